@@ -1,0 +1,57 @@
+"""The `wimu` command: offline tools and helpers, one module per subcommand.
+
+Each subcommand lives in ``wimu_ros/commands/<name>.py`` and exposes
+``register(subparsers)`` (adds its parser and sets ``func``). Modules are
+imported only when listed here, so one broken tool never hides the others.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+SUBCOMMANDS = {
+    # name: (module, one-line help)
+    'demo': ('wimu_ros.commands.demo', 'the live pipeline on the simulated arm'),
+    'simulate': ('wimu_ros.commands.simulate', 'write a simulated session bag'),
+    'record': ('wimu_ros.commands.record', 'record topics to a bag'),
+    'play': ('wimu_ros.commands.play', 'publish a bag with its timing'),
+    'process': ('wimu_ros.commands.process', 'offline pipeline over a bag'),
+    'evaluate': ('wimu_ros.commands.evaluate', "the paper's Table II against a reference"),
+    'plot': ('wimu_ros.commands.plot', 'PNG figures of joint angles'),
+    'calibrate': ('wimu_ros.commands.calibrate', 'calibrate sensors (12-pose or ellipsoid)'),
+    'sf-server': ('wimu_ros.commands.sf_server', 'serve a serial base station over TCP'),
+    'soak': ('wimu_ros.commands.soak', 'long run with injected link faults'),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog='wimu', description='wimu_ros offline tools')
+    sub = parser.add_subparsers(dest='command', metavar='COMMAND')
+    for name, (module, help_text) in SUBCOMMANDS.items():
+        try:
+            mod = importlib.import_module(module)
+        except ModuleNotFoundError as exc:
+            if exc.name != module:
+                raise
+            continue  # not built yet
+        p = mod.register(sub, name, help_text)
+        if p is not None and not p.get_default('func'):
+            raise RuntimeError(f'{module}.register did not set func')
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, 'func', None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == '__main__':
+    sys.exit(main())

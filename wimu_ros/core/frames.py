@@ -1,0 +1,155 @@
+"""Frame and angle conventions shared by every part of wimu_ros.
+
+No rclpy here. Everything else (simulator, orientation methods, joint angles,
+evaluation) uses these functions, so there is one definition of each angle.
+
+World frame: ENU (REP 103) with "north" = magnetic north. x east, y north, z up.
+
+Sensor frame (the way each sensor is worn): x lies along the body segment and
+points distally (upper arm: from shoulder to elbow; forearm: from elbow to
+wrist). With the arm hanging and the subject facing north, y points east and z
+points south (right-handed).
+
+The paper's gravity vector ``g`` is the unit *gravity direction* in the sensor
+frame (what the paper's min/max normalisation gives when "max" is the reading
+with the axis along gravity): ``g = -a / G0`` where ``a`` is the accelerometer's
+specific force (REP 145: +9.81 m/s^2 on an axis pointing up at rest).
+``m`` is the magnetic field in the sensor frame, normalised to unit strength.
+
+The paper's angles of one sensor (``pitch, yaw, roll``):
+- pitch: angle between the segment axis x and straight down, in [0, pi].
+  0 = hanging, pi/2 = horizontal, pi = pointing up. ``pitch = acos(g_x)``.
+- yaw: azimuth of the segment's horizontal direction, counter-clockwise from
+  magnetic north (positive towards west, the REP 103 sense), in (-pi, pi].
+- roll: rotation about the segment axis from the reference attitude in which
+  the sensor z axis lies in the vertical plane through x, pointing downwards
+  (y horizontal). ``roll = atan2(g_y, g_z)``; the paper's asin form covers
+  [-pi/2, pi/2] of it.
+
+At pitch 0 or pi (segment vertical) yaw and roll rotate about the same axis
+and only their sum is observable. There the exact inverse returns roll = 0 and
+puts the whole rotation into yaw (see ``angles_from_rotation``).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+G0 = 9.80665
+"""Standard gravity, m/s^2."""
+
+SINGULAR_SIN_PITCH = 1e-6
+"""Below this |sin(pitch)| the segment is treated as vertical."""
+
+
+def rotation_from_angles(pitch, yaw, roll) -> np.ndarray:
+    """Sensor-to-world (ENU) rotation matrices for the paper's angles.
+
+    Accepts scalars or arrays of one shape S; returns S + (3, 3). The columns
+    are the sensor's x, y, z axes expressed in the world frame.
+    """
+    p = np.asarray(pitch, dtype=float)
+    y = np.asarray(yaw, dtype=float)
+    r = np.asarray(roll, dtype=float)
+    p, y, r = np.broadcast_arrays(p, y, r)
+    sp, cp = np.sin(p), np.cos(p)
+    sy, cy = np.sin(y), np.cos(y)
+    sr, cr = np.sin(r), np.cos(r)
+    # segment axis: bearing clockwise from north is -yaw
+    x = np.stack([-sp * sy, sp * cy, -cp], axis=-1)
+    # reference z: in the vertical plane through x, pointing downwards
+    z0 = np.stack([cp * sy, -cp * cy, -sp], axis=-1)
+    y0 = np.cross(z0, x)
+    ys = cr[..., None] * y0 + sr[..., None] * z0
+    zs = cr[..., None] * z0 - sr[..., None] * y0
+    return np.stack([x, ys, zs], axis=-1)
+
+
+def angles_from_rotation(R) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Exact inverse of ``rotation_from_angles``, valid in every orientation.
+
+    Returns (pitch, yaw, roll) arrays of shape R.shape[:-2]. Where the segment
+    is vertical (|sin pitch| < SINGULAR_SIN_PITCH) roll is 0 and yaw is taken
+    from the sensor y axis, which then carries the whole rotation.
+    """
+    R = np.asarray(R, dtype=float)
+    x = R[..., :, 0]
+    yax = R[..., :, 1]
+    # gravity direction in the sensor frame = R^T (0, 0, -1) = -(third row)
+    gx, gy, gz = -R[..., 2, 0], -R[..., 2, 1], -R[..., 2, 2]
+    pitch = np.arccos(np.clip(gx, -1.0, 1.0))
+    sinp = np.hypot(gy, gz)
+    yaw = np.arctan2(-x[..., 0], x[..., 1])
+    roll = np.arctan2(gy, gz)
+    vertical = sinp < SINGULAR_SIN_PITCH
+    if np.any(vertical):
+        # at the pole y0 = (cos yaw, sin yaw, 0); with roll 0 the y axis is y0
+        yaw_v = np.arctan2(yax[..., 1], yax[..., 0])
+        yaw = np.where(vertical, yaw_v, yaw)
+        roll = np.where(vertical, 0.0, roll)
+    return pitch, yaw, roll
+
+
+def gravity_direction(R) -> np.ndarray:
+    """The paper's unit gravity vector g in the sensor frame: R^T (0, 0, -1)."""
+    R = np.asarray(R, dtype=float)
+    return -R[..., 2, :]
+
+
+def earth_field(inclination_rad: float, strength: float = 1.0) -> np.ndarray:
+    """Earth magnetic field in ENU: north, dipping down by the inclination."""
+    return strength * np.array([0.0, np.cos(inclination_rad), -np.sin(inclination_rad)])
+
+
+def segment_direction(pitch, yaw) -> np.ndarray:
+    """Unit vector of the segment axis (sensor x) in ENU from pitch and yaw."""
+    p = np.asarray(pitch, dtype=float)
+    y = np.asarray(yaw, dtype=float)
+    return np.stack([-np.sin(p) * np.sin(y), np.sin(p) * np.cos(y), -np.cos(p)], axis=-1)
+
+
+def rot_x(a) -> np.ndarray:
+    """Rotation about x by angle a (array-broadcasting)."""
+    a = np.asarray(a, dtype=float)
+    c, s = np.cos(a), np.sin(a)
+    o, z = np.ones_like(a), np.zeros_like(a)
+    return np.stack([np.stack([o, z, z], -1), np.stack([z, c, -s], -1), np.stack([z, s, c], -1)], -2)
+
+
+def rot_y(a) -> np.ndarray:
+    """Rotation about y by angle a (array-broadcasting)."""
+    a = np.asarray(a, dtype=float)
+    c, s = np.cos(a), np.sin(a)
+    o, z = np.ones_like(a), np.zeros_like(a)
+    return np.stack([np.stack([c, z, s], -1), np.stack([z, o, z], -1), np.stack([-s, z, c], -1)], -2)
+
+
+def forearm_rotation(R_upper, flexion, forearm_rot) -> np.ndarray:
+    """Forearm sensor rotation from the upper arm's and the elbow's two angles.
+
+    The elbow flexes about the upper-arm sensor's y axis (flexion > 0 moves the
+    forearm towards the upper arm's -z, i.e. forwards with the arm hanging),
+    then the forearm turns about its own x axis by ``forearm_rot``:
+    ``R_forearm = R_upper @ Ry(flexion) @ Rx(forearm_rot)``.
+    """
+    return np.asarray(R_upper) @ rot_y(flexion) @ rot_x(forearm_rot)
+
+
+def elbow_from_rotations(R_upper, R_forearm) -> tuple[np.ndarray, np.ndarray]:
+    """Exact inverse of ``forearm_rotation``: (flexion, forearm rotation).
+
+    Flexion is the angle between the two segment axes, in [0, pi]; forearm
+    rotation is the residual turn about the forearm axis, in (-pi, pi]. At zero
+    flexion the split is still exact because the flexion axis is fixed in the
+    upper arm.
+    """
+    Rr = np.swapaxes(np.asarray(R_upper), -1, -2) @ np.asarray(R_forearm)
+    # Rr = Ry(f) Rx(r): first column (cos f, 0, -sin f); second row (0, cos r, -sin r)
+    flexion = np.arctan2(-Rr[..., 2, 0], Rr[..., 0, 0])
+    forearm = np.arctan2(-Rr[..., 1, 2], Rr[..., 1, 1])
+    return flexion, forearm
+
+
+def wrap_pi(a) -> np.ndarray:
+    """Wrap angles to (-pi, pi]."""
+    a = np.asarray(a, dtype=float)
+    return np.pi - np.mod(np.pi - a, 2.0 * np.pi)

@@ -1,0 +1,56 @@
+"""Plain data records passed between the core steps (no rclpy)."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Optional
+
+import numpy as np
+
+
+@dataclass
+class AmPacket:
+    """A TinyOS Active Message as it leaves the deframer (or a SerialForwarder).
+
+    ``payload`` is the AM payload only; ``length`` is the header's length byte
+    as received (a decoder checks it against ``len(payload)``).
+    """
+
+    dest: int
+    src: int
+    length: int
+    group: int
+    am_type: int
+    payload: bytes
+    dispatch: int = 0x00
+
+
+@dataclass
+class RawSample:
+    """One sensor sample in ADC counts, decoded from a packet by a layout.
+
+    ``accel``/``mag``/``gyro`` are float arrays of shape (3,) in counts in the
+    sensor chip's own axes, or None when the layout has no such field.
+    ``sample_index`` counts samples within a multi-sample packet (0 for the
+    default WIMU packet); ``samples_per_packet`` says how many the packet held.
+    """
+
+    node_id: int
+    packet_number: int
+    rssi: Optional[int]
+    accel: Optional[np.ndarray]
+    mag: Optional[np.ndarray]
+    gyro: Optional[np.ndarray]
+    am_type: int = 0x80
+    sample_index: int = 0
+    samples_per_packet: int = 1
+    extra: dict = field(default_factory=dict)
+
+
+@dataclass
+class SiSample:
+    """One calibrated sample: m/s^2 (specific force), tesla, rad/s; stamp in s."""
+
+    stamp: float
+    accel: np.ndarray
+    mag: Optional[np.ndarray]
+    gyro: Optional[np.ndarray]
