@@ -1,0 +1,56 @@
+"""Shared test fixtures.
+
+Every ROS test runs with localhost-only discovery and a domain id of its own,
+so tests never see each other or anything off this machine. Set
+WIMU_TEST_DOMAIN_BASE to move the block of ids (default 100..139).
+"""
+from __future__ import annotations
+
+import itertools
+import os
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+SHARED = REPO.parent / 'shared'
+BROAD = SHARED / 'broad'
+
+os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+os.environ.setdefault('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
+
+_BASE = int(os.environ.get('WIMU_TEST_DOMAIN_BASE', '100'))
+_IDS = itertools.cycle(range(_BASE, _BASE + 40))
+
+
+def next_domain_id() -> int:
+    return next(_IDS)
+
+
+@pytest.fixture
+def ros_env(monkeypatch):
+    """Environment for ROS processes of one test: its own domain, localhost only.
+
+    Also applied to this process (for in-process rclpy), and returned as a
+    dict for subprocess.Popen(env=...).
+    """
+    domain = str(next_domain_id())
+    monkeypatch.setenv('ROS_DOMAIN_ID', domain)
+    monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    env = dict(os.environ)
+    env['PYTHONUNBUFFERED'] = '1'
+    env['PYTHONPATH'] = str(REPO) + os.pathsep + env.get('PYTHONPATH', '')
+    return env
+
+
+@pytest.fixture
+def python_exe() -> str:
+    return sys.executable
+
+
+@pytest.fixture
+def broad_dir() -> Path:
+    if not BROAD.is_dir() or not any(BROAD.glob('*.hdf5')):
+        pytest.skip(f'BROAD data not found at {BROAD}')
+    return BROAD

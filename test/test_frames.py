@@ -1,0 +1,59 @@
+"""Angle conventions (core/frames.py): exact inverses and the paper's relations."""
+import numpy as np
+
+from wimu_ros.core import frames
+
+
+def test_hanging_arm_facing_north_axes():
+    R = frames.rotation_from_angles(0.0, 0.0, 0.0)
+    np.testing.assert_allclose(R[:, 0], [0, 0, -1], atol=1e-12)  # x down the arm
+    np.testing.assert_allclose(R[:, 1], [1, 0, 0], atol=1e-12)   # y east
+    np.testing.assert_allclose(R[:, 2], [0, -1, 0], atol=1e-12)  # z south
+
+
+def test_horizontal_arm_pointing_west_has_yaw_plus_90():
+    R = frames.rotation_from_angles(np.pi / 2, np.pi / 2, 0.0)
+    np.testing.assert_allclose(R[:, 0], [-1, 0, 0], atol=1e-12)  # west
+    np.testing.assert_allclose(R[:, 2], [0, 0, -1], atol=1e-12)  # z down at roll 0
+
+
+def test_inverse_is_exact_everywhere_off_the_poles():
+    rng = np.random.default_rng(1)
+    p = rng.uniform(1e-3, np.pi - 1e-3, 2000)
+    y = rng.uniform(-np.pi, np.pi, 2000)
+    r = rng.uniform(-np.pi, np.pi, 2000)
+    R = frames.rotation_from_angles(p, y, r)
+    np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-12)
+    pp, yy, rr = frames.angles_from_rotation(R)
+    np.testing.assert_allclose(pp, p, atol=1e-9)
+    np.testing.assert_allclose(frames.wrap_pi(yy - y), 0, atol=1e-9)
+    np.testing.assert_allclose(frames.wrap_pi(rr - r), 0, atol=1e-9)
+
+
+def test_paper_gravity_relations_hold():
+    # pitch = acos(g_x); roll = asin(g_y / sin(pitch)) for |roll| <= 90 deg
+    p, y, r = np.radians(70.0), np.radians(-30.0), np.radians(25.0)
+    g = frames.gravity_direction(frames.rotation_from_angles(p, y, r))
+    assert np.isclose(np.arccos(g[0]), p)
+    assert np.isclose(np.arcsin(g[1] / np.sin(p)), r)
+
+
+def test_pole_is_defined_and_same_rotation():
+    R = frames.rotation_from_angles(0.0, 0.5, 0.3)
+    p, y, r = frames.angles_from_rotation(R)
+    assert p == 0.0 and r == 0.0
+    np.testing.assert_allclose(frames.rotation_from_angles(p, y, r), R, atol=1e-12)
+
+
+def test_elbow_inverse_exact():
+    rng = np.random.default_rng(2)
+    R1 = frames.rotation_from_angles(rng.uniform(0, np.pi, 500), rng.uniform(-3, 3, 500), rng.uniform(-3, 3, 500))
+    f = rng.uniform(0, np.pi - 1e-3, 500)
+    s = rng.uniform(-np.pi + 1e-3, np.pi - 1e-3, 500)
+    ff, ss = frames.elbow_from_rotations(R1, frames.forearm_rotation(R1, f, s))
+    np.testing.assert_allclose(ff, f, atol=1e-9)
+    np.testing.assert_allclose(ss, s, atol=1e-9)
+    # flexion is the angle between the segment axes
+    R2 = frames.forearm_rotation(R1, f, s)
+    cosang = np.einsum('ni,ni->n', R1[:, :, 0], R2[:, :, 0])
+    np.testing.assert_allclose(np.arccos(np.clip(cosang, -1, 1)), f, atol=1e-7)
