@@ -1,0 +1,153 @@
+"""`wimu evaluate BAG`: the paper's Table II of joint angles against a reference.
+
+Both topics are sensor_msgs/JointState and are matched by joint name. Stamps are
+the messages' header stamps (the bag's receive time where a header stamp is
+zero). The reference is interpolated onto the estimate's stamps
+(``wimu_ros.core.evaluate``); errors are wrapped to (-pi, pi].
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from wimu_ros.core.evaluate import Evaluation, Series, evaluate_joints
+
+ESTIMATE_TOPIC = '/arm/joint_states'
+REFERENCE_TOPIC = '/reference/joint_states'
+JOINT_STATE = 'sensor_msgs/msg/JointState'
+
+
+class BagError(Exception):
+    """A bag that cannot be evaluated (names the bag and topic)."""
+
+
+def read_joint_states(bag: Path, topics: list[str]) -> tuple[dict[str, dict[str, Series]], list[str]]:
+    """Per topic, per joint name, (stamps, positions) from a bag; and warnings.
+
+    Stamps are seconds since the earliest stamp on any of ``topics`` (kept as
+    integer nanoseconds until then, so float precision does not depend on the epoch).
+
+    A message whose position list is shorter than its name list is skipped with a
+    warning naming the topic and message index; the others are kept.
+    """
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    if not bag.exists():
+        raise BagError(f'{bag}: no such bag')
+    raw: dict[str, dict[str, tuple[list[int], list[float]]]] = {t: {} for t in topics}
+    warnings: list[str] = []
+    try:
+        reader = AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_JAZZY))
+        reader.open()
+    except Exception as exc:  # rosbags raises several unrelated types for unreadable bags
+        raise BagError(f'{bag}: cannot open bag: {exc}') from exc
+    try:
+        present = {c.topic: c.msgtype for c in reader.connections}
+        for topic in topics:
+            if topic not in present:
+                raise BagError(f'{bag}: no topic {topic}; topics in the bag: {", ".join(sorted(present)) or "none"}')
+            if present[topic] != JOINT_STATE:
+                raise BagError(f'{bag}: topic {topic} is {present[topic]}, expected {JOINT_STATE}')
+        index = dict.fromkeys(topics, 0)
+        conns = [c for c in reader.connections if c.topic in topics]
+        for conn, bag_time, data in reader.messages(connections=conns):
+            i = index[conn.topic]
+            index[conn.topic] += 1
+            try:
+                msg = reader.deserialize(data, conn.msgtype)
+            except Exception as exc:  # a corrupt message must not lose the others
+                warnings.append(f'{bag}: {conn.topic} message {i}: cannot deserialize ({exc}); skipped')
+                continue
+            if len(msg.position) < len(msg.name):
+                warnings.append(f'{bag}: {conn.topic} message {i}: {len(msg.name)} names but '
+                                f'{len(msg.position)} positions; skipped')
+                continue
+            stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+            if stamp == 0:
+                stamp = bag_time
+            joints = raw[conn.topic]
+            for name, pos in zip(msg.name, msg.position):
+                ts, vs = joints.setdefault(name, ([], []))
+                ts.append(stamp)
+                vs.append(float(pos))
+    finally:
+        reader.close()
+    for topic in topics:
+        if not raw[topic]:
+            raise BagError(f'{bag}: topic {topic} has no joint positions')
+    origin = min(min(ts) for joints in raw.values() for ts, _ in joints.values())
+    series = {topic: {name: ((np.asarray(ts, dtype=np.int64) - origin) * 1e-9, np.asarray(vs))
+                      for name, (ts, vs) in joints.items()}
+              for topic, joints in raw.items()}
+    return series, warnings
+
+
+def format_table(evaluation: Evaluation, title: str) -> str:
+    """Table II as text, degrees."""
+    width = max([len('average')] + [len(d.name) for d in evaluation.dofs])
+    lines = [title, f'{"DoF":<{width}}  {"mean":>8}  {"std":>8}  {"RMSE":>8}  {"n":>7}']
+    for s in [d.stats for d in evaluation.dofs] + [evaluation.average]:
+        if s.name == 'average':
+            lines.append('-' * len(lines[1]))
+        m, sd, r = np.degrees([s.mean, s.std, s.rmse])
+        lines.append(f'{s.name:<{width}}  {m:8.3f}  {sd:8.3f}  {r:8.3f}  {s.count:7d}')
+    return '\n'.join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Evaluate, print the table, write JSON and figures on request."""
+    bag = Path(args.bag)
+    try:
+        series, warnings = read_joint_states(bag, [args.estimate, args.reference])
+        evaluation = evaluate_joints(series[args.estimate], series[args.reference], max_gap=args.max_gap)
+    except (BagError, ValueError) as exc:
+        print(f'wimu evaluate: error: {exc}', file=sys.stderr)
+        return 1
+    for w in warnings:
+        print(f'wimu evaluate: warning: {w}', file=sys.stderr)
+    skipped = sorted(set(series[args.estimate]) ^ set(series[args.reference]))
+    if skipped:
+        print(f'wimu evaluate: warning: joints not in both topics, not evaluated: {", ".join(skipped)}',
+              file=sys.stderr)
+    for d in evaluation.dofs:
+        if d.stats.count == 0:
+            print(f'wimu evaluate: warning: {d.name}: no estimate sample within the reference', file=sys.stderr)
+    title = (f'Table II: {args.estimate} - {args.reference} (deg; reference interpolated '
+             f'onto the estimate stamps)')
+    if args.json != '-':
+        print(format_table(evaluation, title))
+    if args.json:
+        doc = {'bag': str(bag), 'estimate': args.estimate, 'reference': args.reference,
+               'alignment': 'reference interpolated onto estimate stamps',
+               'max_gap_s': args.max_gap, **evaluation.to_dict()}
+        text = json.dumps(doc, indent=2, allow_nan=False)
+        if args.json == '-':
+            print(text)
+        else:
+            Path(args.json).write_text(text + '\n')
+    if args.plot:
+        from wimu_ros import plotting
+        paths = plotting.error_vs_angle(evaluation, args.plot) + [plotting.traces(evaluation, args.plot)]
+        print(f'wrote {len(paths)} figures to {args.plot}', file=sys.stderr)
+    return 0
+
+
+def register(subparsers, name: str, help_text: str) -> argparse.ArgumentParser:
+    """Add the `evaluate` subcommand."""
+    p = subparsers.add_parser(name, help=help_text, description=__doc__.split('\n\n')[0])
+    p.add_argument('bag', metavar='BAG', help='rosbag2 directory or ROS 1 bag')
+    p.add_argument('--estimate', default=ESTIMATE_TOPIC, metavar='TOPIC',
+                   help=f'estimated JointState topic (default {ESTIMATE_TOPIC})')
+    p.add_argument('--reference', default=REFERENCE_TOPIC, metavar='TOPIC',
+                   help=f'reference JointState topic (default {REFERENCE_TOPIC})')
+    p.add_argument('--max-gap', type=float, default=0.5, metavar='S',
+                   help='do not interpolate the reference across gaps longer than S seconds (default 0.5)')
+    p.add_argument('--plot', metavar='DIR', help='write error-vs-angle and trace PNGs to DIR')
+    p.add_argument('--json', metavar='FILE', help="write the table as JSON to FILE ('-': stdout only)")
+    p.set_defaults(func=run)
+    return p
