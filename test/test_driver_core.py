@@ -1,0 +1,126 @@
+"""DriverCore: bytes -> SI readings, unknown nodes, faults, stamps, health."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from wimu_ros.core import shimmer
+from wimu_ros.core.driver_core import DriverCore
+from wimu_ros.core.framing import encode_am, encode_frame, frame_am
+from wimu_ros.core.health import OK, STALE, WARN
+from wimu_ros.core.layout import PacketDecoder
+from wimu_ros.core.types import AmPacket
+
+SENSORS = {1: 'upper_arm', 2: 'forearm'}
+WIMU = PacketDecoder.from_config()
+
+
+def frames(node: int, numbers, am_type=0x81, rssi=-60) -> bytes:
+    return b''.join(frame_am(WIMU.encode(node, am_type, n, rssi, [2048 + 101, 2048, 2048 - 202],
+                                         [580, -1160, 290], [1843 + 273, 1843, 1843]))
+                    for n in numbers)
+
+
+def test_readings_are_si_with_names_and_raw_packet():
+    logs = []
+    core = DriverCore(WIMU, SENSORS, 20.0, log=lambda lv, m: logs.append((lv, m)))
+    (r,) = core.feed(frames(2, [7]), rx_time=100.0)
+    assert (r.node_id, r.sensor, r.frame_id, r.packet_number, r.rssi, r.stamp) == (
+        2, 'forearm', 'forearm', 7, -60, 100.0)
+    # chip axes -> sensor axes: accel R = diag(-1, -1, 1)
+    np.testing.assert_allclose(r.accel, [-1.0, 0.0, -2.0])
+    np.testing.assert_allclose(r.mag, np.array([1.0, -2.0, -0.5]) * 1e-4)   # tesla
+    np.testing.assert_allclose(r.gyro, [0.0, -np.deg2rad(100.0), 0.0])
+    assert r.packet.src == 2 and r.raw.accel.tolist() == [2149, 2048, 1846]
+    assert logs == []
+
+
+def test_unknown_node_published_or_dropped_and_reported_once():
+    logs = []
+    core = DriverCore(WIMU, SENSORS, 20.0, log=lambda lv, m: logs.append((lv, m)))
+    out = core.feed(frames(9, range(3)), 1.0)
+    assert [r.sensor for r in out] == ['sensor_9'] * 3
+    assert logs == [('warn', 'unknown node id 9 (not in sensors): publishing it as sensor_9')]
+    assert [s.name for s in core.diagnostics(1.0)][-1] == 'wimu_driver: sensor_9'
+    logs.clear()
+    core = DriverCore(WIMU, SENSORS, 20.0, unknown_policy='drop',
+                      log=lambda lv, m: logs.append((lv, m)))
+    assert core.feed(frames(9, range(3)) + frames(1, [0]), 1.0)[0].sensor == 'upper_arm'
+    assert len(logs) == 1 and 'dropping' in logs[0][1]
+    assert core.link_counts() == {'unknown_node': 3}
+
+
+def test_faults_counted_and_only_their_frame_lost():
+    good = [frames(1, [i]) for i in range(6)]
+    wrong_dispatch = encode_frame(b'\x01' + encode_am(WIMU.encode(1, 0x80, 50, -60, [0, 0, 0], [0, 0, 0]))[1:])
+    wrong_type = frame_am(AmPacket(0, 1, 15, 0x22, 0x33, bytes(15)))
+    pkt = WIMU.encode(1, 0x80, 52, -60, [0, 0, 0], [0, 0, 0])
+    lying = encode_frame(encode_am(pkt)[:5] + b'\x30' + encode_am(pkt)[6:])
+    short_payload = frame_am(AmPacket(0, 1, 10, 0x22, 0x80, bytes(10)))
+    bad_crc = bytearray(frames(1, [53]))
+    bad_crc[5] ^= 0xFF
+    stream = (b'junk' + good[0] + wrong_dispatch + good[1] + wrong_type + good[2] + lying +
+              good[3] + short_payload + good[4] + bytes(bad_crc) + good[5])
+    logs = []
+    core = DriverCore(WIMU, SENSORS, 20.0, log=lambda lv, m: logs.append((lv, m)))
+    out = [r for i in range(0, len(stream), 5) for r in core.feed(stream[i:i + 5], 1.0)]
+    assert [r.packet_number for r in out] == list(range(6))
+    assert core.link_counts() == {'garbage_bytes': 4, 'bad_dispatch': 1, 'bad_length': 1,
+                                  'bad_crc': 1}
+    h = core.health[1]
+    assert h.rejected == {'unknown_am_type': 1, 'bad_payload_length': 1}
+    assert h.packets == 6 and h.lost == 0
+    assert sum(1 for lv, _ in logs if lv == 'warn') == 6
+    assert any('dispatch byte at offset 0 is 0x01' in m for _, m in logs)
+
+
+def test_receive_stamps_for_multi_sample_packets():
+    d = PacketDecoder.from_config('shimmer_simple_accel_gyro')
+    rows = np.full((7, 3), 2048.0)
+    data = frame_am(d.encode(1, 0x7F, 10, None, rows, None, rows))
+    core = DriverCore(d, SENSORS, 20.0)
+    out = core.feed(data, 50.0)
+    assert [r.sample_index for r in out] == list(range(7))
+    assert [r.stamp for r in out] == pytest.approx([50.0 - (6 - k) * 0.05 for k in range(7)])
+    assert core.health[1].samples == 7 and core.health[1].packets == 1
+
+
+def test_packet_stamps_monotonic_no_jitter_reanchor_after_gap():
+    core = DriverCore(WIMU, SENSORS, 20.0, stamp_source='packet')
+    rng = np.random.default_rng(1)
+    numbers = list(range(65530, 65536)) + list(range(0, 4)) + list(range(10, 14))
+    stamps = []
+    for i, n in enumerate(numbers):
+        jitter = rng.uniform(0, 0.03)
+        t = 10.0 + (i if n >= 65530 or n < 4 else i + 6) * 0.05 + jitter
+        stamps += [r.stamp for r in core.feed(frames(1, [n]), t)]
+    first = stamps[0]
+    # wrap-around keeps the exact 50 ms spacing
+    assert stamps[:10] == pytest.approx([first + k * 0.05 for k in range(10)])
+    assert all(b > a for a, b in zip(stamps, stamps[1:]))
+    assert stamps[11] - stamps[10] == pytest.approx(0.05)
+    assert core.health[1].lost == 6
+    assert core._clocks[1].anchors == 2
+
+
+def test_health_levels_and_summary():
+    core = DriverCore(WIMU, SENSORS, 20.0, rssi_warn_dbm=-80, stale_timeout=1.0)
+    for i in range(120):                # 6 s at 20 Hz, every 4th packet lost, weak signal
+        if i % 4:
+            core.feed(frames(1, [i], rssi=-90 + i % 3), 10.0 + i * 0.05)
+    st = {s.name: s for s in core.diagnostics(10.0 + 119 * 0.05)}
+    up = st['wimu_driver: upper_arm']
+    assert up.level == WARN
+    assert 'rate 15.0 Hz below expected 20.0 Hz' in up.message
+    assert 'RSSI' in up.message and 'lost' in up.message
+    vals = dict(up.values)
+    assert vals['packets received'] == '90' and vals['packets lost'] == '29'
+    assert vals['rssi min (dBm)'] == '-90' and vals['rssi last (dBm)'] == '-88'
+    assert st['wimu_driver: forearm'].level == STALE
+    assert core.diagnostics(30.0)[0].level == STALE
+    assert 'upper_arm (node 1): 90 packets' in core.summary()
+    core2 = DriverCore(WIMU, SENSORS, 20.0)
+    for i in range(10):
+        core2.feed(frames(1, [i]), i * 0.05)
+    assert core2.diagnostics(0.5)[0].level == OK
+    assert core2.diagnostics(0.5, link_up=False)[0].level == 2

@@ -1,0 +1,266 @@
+"""The driver's pure core: link bytes -> calibrated per-sample readings (no rclpy).
+
+``DriverCore.feed(bytes, rx_time)`` deframes serial bytes, parses the AM header,
+maps the node id to a sensor name, decodes the payload with a layout, converts
+counts to SI units with the sensor's calibration, stamps every sample and keeps
+per-sensor link health. ``feed_packet`` takes an already deframed packet (from
+a SerialForwarder).
+
+Time stamps (``stamp_source``):
+
+* ``receive`` (default): host receive time of the packet. In a packet of n
+  samples, sample k is stamped ``rx_time - (n - 1 - k) / rate_hz``.
+* ``packet``: from the packet number and ``rate_hz``. The first packet of a
+  sensor anchors its clock at the receive time; each next packet advances it
+  by exactly n / rate_hz per packet number, so stamps have no host jitter.
+  The anchor is reset to the receive time after a gap in the packet numbers,
+  a sensor restart, or when the stamp drifts more than ``max_skew`` seconds
+  from the receive time; stamps never go backwards.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Callable, Optional
+
+import numpy as np
+
+from . import shimmer
+from .framing import (PROTO_PACKET_ACK, PROTO_PACKET_NOACK, Deframer, FrameError, parse_am)
+from .health import HealthStatus, SensorHealth
+from .layout import LayoutError, PacketDecoder
+from .types import AmPacket, RawSample
+
+LogFn = Callable[[str, str], None]
+PACKET_MOD = 65536
+
+
+class ShimmerDefaultCalibration:
+    """Shimmer2r datasheet calibration (accel 1.5 g) from core/shimmer.py.
+
+    Stands in until core/calibration.py provides ``shimmer_default()``.
+    """
+
+    def accel_si(self, counts) -> np.ndarray:
+        return shimmer.ACCEL_1_5G.to_si(counts)
+
+    def mag_si(self, counts) -> np.ndarray:
+        return shimmer.MAG.to_si(counts)
+
+    def gyro_si(self, counts) -> np.ndarray:
+        return shimmer.GYRO.to_si(counts)
+
+
+def default_calibration() -> Any:
+    """``calibration.shimmer_default()`` when that module exists, else the datasheet model."""
+    try:
+        from . import calibration
+    except ImportError:
+        return ShimmerDefaultCalibration()
+    return calibration.shimmer_default()
+
+
+@dataclass
+class Reading:
+    """One calibrated sample of one sensor, ready to publish."""
+
+    node_id: int
+    sensor: str
+    frame_id: str
+    stamp: float
+    packet_number: int
+    rssi: Optional[int]
+    sample_index: int
+    samples_per_packet: int
+    accel: Optional[np.ndarray]   # m/s^2 (specific force)
+    mag: Optional[np.ndarray]     # tesla
+    gyro: Optional[np.ndarray]    # rad/s
+    packet: AmPacket
+    raw: RawSample
+
+
+class _PacketClock:
+    """Packet-number time base of one sensor (see module docstring)."""
+
+    def __init__(self, rate_hz: float, max_skew: float):
+        self.rate = rate_hz
+        self.max_skew = max_skew
+        self.anchor_time = 0.0
+        self.anchor_count = 0
+        self.count: int | None = None   # unwrapped packet number
+        self.last_stamp = -np.inf
+        self.anchors = 0
+
+    def first_stamp(self, packet_number: int, n: int, rx_time: float) -> float:
+        """Stamp of sample 0 of a packet of n samples received at rx_time."""
+        rx_first = rx_time - (n - 1) / self.rate
+        diff = 1 if self.count is None else (packet_number - self.count) % PACKET_MOD
+        self.count = packet_number if self.count is None else self.count + diff
+        predicted = self.anchor_time + (self.count - self.anchor_count) * n / self.rate
+        if self.anchors == 0 or diff != 1 or abs(predicted - rx_first) > self.max_skew:
+            # first packet, gap, duplicate, restart or drift: re-anchor, never backwards
+            self.anchor_time = max(rx_first, self.last_stamp + 1.0 / self.rate)
+            self.anchor_count = self.count
+            self.anchors += 1
+            predicted = self.anchor_time
+        self.last_stamp = predicted + (n - 1) / self.rate
+        return predicted
+
+
+class DriverCore:
+    """Bytes or packets in, calibrated and stamped ``Reading`` objects out."""
+
+    def __init__(self, decoder: PacketDecoder, sensors: dict[int, str], rate_hz: float,
+                 calibrations: dict[int, Any] | Callable[[int], Any] | None = None,
+                 stamp_source: str = 'receive', unknown_policy: str = 'publish',
+                 log: LogFn | None = None, rssi_warn_dbm: float = -85.0,
+                 stale_timeout: float = 1.0, max_skew: float = 0.5, start_time: float = 0.0):
+        if stamp_source not in ('receive', 'packet'):
+            raise ValueError(f"stamp_source must be 'receive' or 'packet', got {stamp_source!r}")
+        if unknown_policy not in ('publish', 'drop'):
+            raise ValueError(f"unknown_policy must be 'publish' or 'drop', got {unknown_policy!r}")
+        if not rate_hz > 0:
+            raise ValueError(f'rate_hz must be positive, got {rate_hz!r}')
+        self.decoder = decoder
+        self.sensors = {int(k): str(v) for k, v in sensors.items()}
+        self.rate_hz = float(rate_hz)
+        self.calibrations = calibrations if calibrations is not None else {}
+        self.stamp_source = stamp_source
+        self.unknown_policy = unknown_policy
+        self.log = log or (lambda level, msg: None)
+        self.rssi_warn_dbm = rssi_warn_dbm
+        self.stale_timeout = stale_timeout
+        self.max_skew = max_skew
+        self.start_time = start_time
+        self.deframer = Deframer(on_reject=self._on_frame_reject)
+        # packet-level rejects not attributable to a known sensor, and ack frames
+        self.link_stats: dict[str, int] = {}
+        self.unknown_nodes: set[int] = set()
+        self.health: dict[int, SensorHealth] = {nid: self._new_health(nid, name)
+                                                for nid, name in self.sensors.items()}
+        self._cal_cache: dict[int, Any] = {}
+        self._clocks: dict[int, _PacketClock] = {}
+        self._warned: set[str] = set()
+
+    # ------------------------------------------------------------------ input
+    def feed(self, data: bytes, rx_time: float) -> list[Reading]:
+        """Serial bytes (any split) received at ``rx_time`` -> readings."""
+        out: list[Reading] = []
+        for frame in self.deframer.feed(data):
+            if frame.proto not in (PROTO_PACKET_NOACK, PROTO_PACKET_ACK):
+                self._count('ack_frames')
+                continue
+            out += self._packet(frame.packet, rx_time, f'frame at byte {frame.offset}')
+        return out
+
+    def feed_packet(self, packet: bytes, rx_time: float) -> list[Reading]:
+        """One deframed packet (dispatch + AM header + payload) -> readings."""
+        return self._packet(packet, rx_time, 'packet')
+
+    # ------------------------------------------------------------------ reports
+    def diagnostics(self, now: float, link_up: bool = True) -> list[HealthStatus]:
+        """One status per sensor (configured ones first, then unknown ones published)."""
+        stats = self.link_counts()
+        return [h.status(now, link_up, stats) for h in self.health.values()]
+
+    def link_counts(self) -> dict[str, int]:
+        """Link-wide reject counts (deframer and packet level), non-zero only."""
+        merged = {k: v for k, v in self.deframer.stats.items() if v}
+        for k, v in self.link_stats.items():
+            merged[k] = merged.get(k, 0) + v
+        return merged
+
+    def summary(self) -> str:
+        """The shutdown log line: per-sensor counts and link-wide rejects."""
+        parts = [h.summary() for h in self.health.values()]
+        link = ', '.join(f'{v} {k}' for k, v in sorted(self.link_counts().items())) or 'no rejects'
+        return (f'{self.deframer.frames_ok} good frames; link: {link}; ' + '; '.join(parts))
+
+    # ------------------------------------------------------------------ internals
+    def _new_health(self, node_id: int, name: str) -> SensorHealth:
+        return SensorHealth(name, node_id, self.rate_hz, self.rssi_warn_dbm,
+                            self.stale_timeout, start_time=self.start_time)
+
+    def _count(self, reason: str) -> None:
+        self.link_stats[reason] = self.link_stats.get(reason, 0) + 1
+
+    def _warn_once(self, key: str, msg: str) -> None:
+        if key in self._warned:
+            self.log('debug', msg)
+        else:
+            self._warned.add(key)
+            self.log('warn', msg + ' (further ones counted, logged at debug level)')
+
+    def _on_frame_reject(self, offset: int, reason: str) -> None:
+        self._warn_once(f'frame:{reason}', f'serial frame rejected at byte {offset}: {reason}')
+
+    def _calibration(self, node_id: int) -> Any:
+        cal = self._cal_cache.get(node_id)
+        if cal is None:
+            if callable(self.calibrations):
+                cal = self.calibrations(node_id)
+            else:
+                cal = self.calibrations.get(node_id)
+            if cal is None:
+                cal = default_calibration()
+            self._cal_cache[node_id] = cal
+        return cal
+
+    def _sensor_name(self, node_id: int) -> str | None:
+        name = self.sensors.get(node_id)
+        if name is not None:
+            return name
+        if node_id not in self.unknown_nodes:
+            self.unknown_nodes.add(node_id)
+            action = (f'publishing it as sensor_{node_id}' if self.unknown_policy == 'publish'
+                      else 'dropping its packets')
+            self.log('warn', f'unknown node id {node_id} (not in sensors): {action}')
+        if self.unknown_policy == 'drop':
+            self._count('unknown_node')
+            return None
+        name = f'sensor_{node_id}'
+        self.health[node_id] = self._new_health(node_id, name)
+        self.sensors[node_id] = name
+        return name
+
+    def _packet(self, packet: bytes, rx_time: float, where: str) -> list[Reading]:
+        try:
+            pkt = parse_am(packet)
+        except FrameError as exc:
+            self._count(exc.reason)
+            self._warn_once(f'am:{exc.reason}', f'{where}: {exc}')
+            return []
+        name = self._sensor_name(pkt.src)
+        if name is None:
+            return []
+        health = self.health[pkt.src]
+        try:
+            samples = self.decoder.decode(pkt)
+        except LayoutError as exc:
+            health.reject(exc.reason)
+            self._warn_once(f'layout:{pkt.src}:{exc.reason}', f'{where}: {exc}')
+            return []
+        n = len(samples)
+        health.packet(samples[0].packet_number, samples[0].rssi, rx_time, n)
+        if self.stamp_source == 'packet':
+            clock = self._clocks.get(pkt.src)
+            if clock is None:
+                clock = self._clocks[pkt.src] = _PacketClock(self.rate_hz, self.max_skew)
+            t0 = clock.first_stamp(samples[0].packet_number, n, rx_time)
+        else:
+            t0 = rx_time - (n - 1) / self.rate_hz
+        cal = self._calibration(pkt.src)
+        accel = self._convert(cal.accel_si, [s.accel for s in samples])
+        mag = self._convert(cal.mag_si, [s.mag for s in samples])
+        gyro = self._convert(cal.gyro_si, [s.gyro for s in samples])
+        return [Reading(node_id=pkt.src, sensor=name, frame_id=name,
+                        stamp=t0 + k / self.rate_hz, packet_number=s.packet_number,
+                        rssi=s.rssi, sample_index=s.sample_index,
+                        samples_per_packet=s.samples_per_packet,
+                        accel=accel[k], mag=mag[k], gyro=gyro[k], packet=pkt, raw=s)
+                for k, s in enumerate(samples)]
+
+    @staticmethod
+    def _convert(fn: Callable, rows: list) -> list:
+        if rows[0] is None:
+            return [None] * len(rows)
+        return list(np.asarray(fn(np.vstack(rows)), dtype=float))

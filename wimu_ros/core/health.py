@@ -1,0 +1,175 @@
+"""Per-sensor link statistics for /diagnostics (no rclpy).
+
+``SensorHealth`` counts what arrives from one node id; ``status(now)`` turns
+the counts into a ``HealthStatus`` (level, message, key-values) that the
+driver node copies into a diagnostic_msgs/DiagnosticStatus. Levels are
+diagnostic_msgs' byte values.
+"""
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+
+OK, WARN, ERROR, STALE = 0, 1, 2, 3
+LEVEL_NAMES = {OK: 'OK', WARN: 'WARN', ERROR: 'ERROR', STALE: 'STALE'}
+PACKET_MOD = 65536
+RATE_WARN_FRACTION = 0.8   # WARN below this share of the expected sample rate
+LOSS_WARN_FRACTION = 0.05  # WARN when more than this share of recent packets was lost
+
+
+@dataclass
+class HealthStatus:
+    """One sensor's status: what a DiagnosticStatus holds."""
+
+    level: int
+    name: str
+    message: str
+    hardware_id: str
+    values: list[tuple[str, str]] = field(default_factory=list)
+
+
+class SensorHealth:
+    """Link statistics of one sensor (one node id).
+
+    Rates are in samples per second over the last ``window`` seconds; packet
+    loss comes from gaps in the 16-bit packet number (wrapping at 65536). A
+    backwards jump (sensor reboot) re-anchors the count and is counted in
+    ``restarts``; a repeated number counts in ``duplicates``.
+    """
+
+    def __init__(self, name: str, node_id: int, expected_rate_hz: float,
+                 rssi_warn_dbm: float = -85.0, stale_timeout: float = 1.0,
+                 window: float = 5.0, start_time: float = 0.0):
+        self.name = name
+        self.node_id = node_id
+        self.expected_rate_hz = float(expected_rate_hz)
+        self.rssi_warn_dbm = float(rssi_warn_dbm)
+        self.stale_timeout = float(stale_timeout)
+        self.window = float(window)
+        self.start_time = start_time
+        self.packets = 0
+        self.samples = 0
+        self.lost = 0
+        self.duplicates = 0
+        self.restarts = 0
+        self.rejected: dict[str, int] = {}
+        self.rssi_last: int | None = None
+        self.rssi_min: int | None = None
+        self._rssi_sum = 0
+        self._rssi_n = 0
+        self.first_rx: float | None = None
+        self.last_rx: float | None = None
+        self._last_number: int | None = None
+        # (rx_time, samples, lost_before, rssi) of recent packets
+        self._recent: deque[tuple[float, int, int, int | None]] = deque()
+
+    def packet(self, packet_number: int, rssi: int | None, rx_time: float,
+               samples: int = 1) -> int:
+        """Count one received packet; returns the packets lost just before it."""
+        gap = 0
+        if self._last_number is not None:
+            diff = (packet_number - self._last_number) % PACKET_MOD
+            if diff == 0:
+                self.duplicates += 1
+            elif diff < PACKET_MOD // 2:
+                gap = diff - 1
+            else:
+                self.restarts += 1
+        self._last_number = packet_number
+        self.lost += gap
+        self.packets += 1
+        self.samples += samples
+        if rssi is not None:
+            self.rssi_last = rssi
+            self.rssi_min = rssi if self.rssi_min is None else min(self.rssi_min, rssi)
+            self._rssi_sum += rssi
+            self._rssi_n += 1
+        if self.first_rx is None:
+            self.first_rx = rx_time
+        self.last_rx = rx_time
+        self._recent.append((rx_time, samples, gap, rssi))
+        self._trim(rx_time)
+        return gap
+
+    def reject(self, reason: str) -> None:
+        """Count a packet from this node that could not be decoded."""
+        self.rejected[reason] = self.rejected.get(reason, 0) + 1
+
+    def _trim(self, now: float) -> None:
+        while self._recent and self._recent[0][0] <= now - self.window:
+            self._recent.popleft()
+
+    @property
+    def rssi_mean(self) -> float | None:
+        return self._rssi_sum / self._rssi_n if self._rssi_n else None
+
+    def rate(self, now: float) -> float:
+        """Samples per second over the last window (or since the first packet)."""
+        self._trim(now)
+        if self.first_rx is None:
+            return 0.0
+        span = min(self.window, now - self.first_rx)
+        if span <= 0:
+            return 0.0
+        return sum(r[1] for r in self._recent) / span
+
+    def status(self, now: float, link_up: bool = True,
+               link_stats: dict[str, int] | None = None) -> HealthStatus:
+        """Level and message at time ``now``: ERROR link down, STALE silent, WARN degraded."""
+        rate = self.rate(now)
+        recent = list(self._recent)
+        recent_rssi = [r[3] for r in recent if r[3] is not None]
+        recent_rssi_mean = sum(recent_rssi) / len(recent_rssi) if recent_rssi else None
+        recent_lost = sum(r[2] for r in recent)
+        recent_total = recent_lost + len(recent)
+        problems: list[str] = []
+        if not link_up:
+            level, problems = ERROR, ['link down']
+        elif self.last_rx is None:
+            level, problems = STALE, ['no packets yet']
+        elif now - self.last_rx > self.stale_timeout:
+            level, problems = STALE, [f'no packets for {now - self.last_rx:.1f} s']
+        else:
+            level = OK
+            up_long_enough = now - self.first_rx >= self.window
+            if up_long_enough and rate < RATE_WARN_FRACTION * self.expected_rate_hz:
+                problems.append(f'rate {rate:.1f} Hz below expected {self.expected_rate_hz:.1f} Hz')
+            if recent_total and recent_lost / recent_total > LOSS_WARN_FRACTION:
+                problems.append(f'{recent_lost} of {recent_total} recent packets lost')
+            if recent_rssi_mean is not None and recent_rssi_mean < self.rssi_warn_dbm:
+                problems.append(f'RSSI {recent_rssi_mean:.0f} dBm below {self.rssi_warn_dbm:.0f} dBm')
+            if problems:
+                level = WARN
+        message = '; '.join(problems) if problems else 'receiving'
+
+        def fmt(v: float | int | None, spec: str = '.1f') -> str:
+            return 'n/a' if v is None else format(v, spec)
+
+        values = [
+            ('node id', str(self.node_id)),
+            ('rate (Hz)', f'{rate:.2f}'),
+            ('expected rate (Hz)', f'{self.expected_rate_hz:.2f}'),
+            ('packets received', str(self.packets)),
+            ('samples received', str(self.samples)),
+            ('packets lost', str(self.lost)),
+            ('duplicates', str(self.duplicates)),
+            ('restarts', str(self.restarts)),
+            ('rssi last (dBm)', fmt(self.rssi_last, 'd')),
+            ('rssi min (dBm)', fmt(self.rssi_min, 'd')),
+            ('rssi mean (dBm)', fmt(self.rssi_mean)),
+            ('seconds since last packet', fmt(None if self.last_rx is None else now - self.last_rx, '.2f')),
+        ]
+        values += [(f'rejected: {k}', str(v)) for k, v in sorted(self.rejected.items())]
+        values += [(f'link: {k}', str(v)) for k, v in sorted((link_stats or {}).items())]
+        return HealthStatus(level, f'wimu_driver: {self.name}', message,
+                            f'node {self.node_id}', values)
+
+    def summary(self) -> str:
+        """One line of counts for the shutdown log."""
+        rej = sum(self.rejected.values())
+        mean = self.rssi_mean
+        rssi = ('rssi n/a' if mean is None else
+                f'rssi last/min/mean {self.rssi_last}/{self.rssi_min}/{mean:.1f} dBm')
+        return (f'{self.name} (node {self.node_id}): {self.packets} packets, {self.samples} samples, '
+                f'{self.lost} lost, {self.duplicates} duplicates, {self.restarts} restarts, '
+                f'{rej} rejected, {rssi}')
