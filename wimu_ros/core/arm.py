@@ -1,0 +1,91 @@
+"""Arm joint angles from the two segment orientations (no rclpy).
+
+Vector order everywhere (``JOINT_SUFFIXES``): alpha1 shoulder elevation,
+alpha2 shoulder direction, alpha3 shoulder rotation, sigma1 elbow flexion,
+sigma2 forearm rotation, in radians.
+
+- ``paper_joint_angles``: the WIMU paper's definitions on each sensor's
+  (pitch, yaw, roll); use it with the ``paper`` orientation method.
+- ``joint_angles``: the same five angles, exact, from the two rotations; use it
+  with ``ecompass`` and ``fused``.
+- ``isb_joint_angles``: the ISB recommendation (Wu et al. 2005) as far as two
+  sensors allow.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from . import frames
+
+JOINT_SUFFIXES = ('shoulder_elevation', 'shoulder_direction', 'shoulder_rotation',
+                  'elbow_flexion', 'forearm_rotation')
+
+SIDES = ('right', 'left')
+
+GIMBAL_SIN = 1e-9
+"""Below this |sin| of the middle Euler angle the ISB sequence is at gimbal lock."""
+
+# ISB segment axes in sensor coordinates: X anterior = -z_s, Y proximal = -x_s,
+# Z lateral (right arm) = y_s. Columns of _ISB_FROM_SENSOR.
+_ISB_FROM_SENSOR = np.array([[0.0, -1.0, 0.0],
+                             [0.0, 0.0, 1.0],
+                             [-1.0, 0.0, 0.0]])
+
+
+def joint_names(side: str = 'right') -> list[str]:
+    """The five joint names for ``side``: ``<side>_<suffix>``."""
+    if not side or not isinstance(side, str):
+        raise ValueError(f'side must be a non-empty string, got {side!r}')
+    return [f'{side}_{s}' for s in JOINT_SUFFIXES]
+
+
+def _rpy(x, name: str) -> np.ndarray:
+    a = np.asarray(x, dtype=float)
+    if a.ndim < 1 or a.shape[-1] != 3:
+        raise ValueError(f'{name} must be (pitch, yaw, roll) with last dimension 3, got {a.shape}')
+    return a
+
+
+def paper_joint_angles(upper, forearm) -> np.ndarray:
+    """The paper's five angles from the two sensors' (pitch, yaw, roll).
+
+    alpha1 = pitch1, alpha2 = yaw1, alpha3 = roll1; sigma1 = angle in [0, pi]
+    between the segment directions given by (pitch1, yaw1) and (pitch2, yaw2)
+    (atan2 of cross and dot product: finite and accurate everywhere);
+    sigma2 = roll2 - roll1 wrapped to (-pi, pi]. ``upper`` and ``forearm`` are
+    (..., 3); returns (..., 5).
+    """
+    u = _rpy(upper, 'upper')
+    f = _rpy(forearm, 'forearm')
+    u, f = np.broadcast_arrays(u, f)
+    d1 = frames.segment_direction(u[..., 0], u[..., 1])
+    d2 = frames.segment_direction(f[..., 0], f[..., 1])
+    flex = np.arctan2(np.linalg.norm(np.cross(d1, d2), axis=-1), np.sum(d1 * d2, axis=-1))
+    rot = frames.wrap_pi(f[..., 2] - u[..., 2])
+    return np.stack([u[..., 0], u[..., 1], u[..., 2], flex, rot], axis=-1)
+
+
+def as_matrix(R) -> np.ndarray:
+    """Rotation matrices (..., 3, 3) from matrices or quaternions (..., 4) (x, y, z, w)."""
+    a = np.asarray(R, dtype=float)
+    if a.shape[-1] == 4:
+        return Rotation.from_quat(a.reshape(-1, 4)).as_matrix().reshape(a.shape[:-1] + (3, 3))
+    if a.ndim >= 2 and a.shape[-2:] == (3, 3):
+        return a
+    raise ValueError(f'expected rotation matrices (..., 3, 3) or quaternions (..., 4), got {a.shape}')
+
+
+def joint_angles(R_upper, R_forearm) -> np.ndarray:
+    """The five angles, exact, from the sensor -> ENU rotations of both segments.
+
+    Inputs are (..., 3, 3) matrices or (..., 4) quaternions (x, y, z, w).
+    alpha = frames.angles_from_rotation(R_upper) (at a vertical upper arm roll
+    is 0 and yaw carries the turn); sigma = frames.elbow_from_rotations.
+    Returns (..., 5).
+    """
+    R1 = as_matrix(R_upper)
+    R2 = as_matrix(R_forearm)
+    pitch, yaw, roll = frames.angles_from_rotation(R1)
+    flex, rot = frames.elbow_from_rotations(R1, R2)
+    return np.stack(np.broadcast_arrays(pitch, yaw, roll, flex, rot), axis=-1)

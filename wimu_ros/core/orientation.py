@@ -1,0 +1,386 @@
+"""Orientation of one sensor from accelerometer, magnetometer and gyroscope.
+
+Three methods, each a streaming object (``update`` one sample at a time) with a
+vectorised ``batch`` twin that gives the same numbers and leaves the same state:
+
+- ``paper``: the WIMU paper's equations, exactly as written, on the mean of the
+  last ``history_size`` samples. Correct only in part of the range.
+- ``ecompass``: an exact accelerometer + magnetometer (TRIAD) solution on the
+  same means, valid in every orientation and independent of the inclination.
+- ``fused``: the VQF filter (gyro + accel + mag, rest detection, magnetic
+  disturbance rejection); falls back to ``ecompass`` without a gyroscope.
+
+Inputs are SI (REP 145): ``accel`` specific force in m/s^2 (+G0 on an axis
+pointing up at rest), ``mag`` in tesla (any unit works: only its direction is
+used), ``gyro`` in rad/s, all in the sensor frame of ``core.frames``. Outputs
+are sensor -> ENU quaternions in ROS order (x, y, z, w) and the paper's
+(pitch, yaw, roll) in radians (see ``core.frames``).
+
+Missing data: a sample whose ``accel`` (or ``mag``) is None or not finite is
+left out of that sensor's history; the result then comes from the samples that
+are there. No NaN and no exception from bad numbers ever reaches an output.
+"""
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+from typing import Optional, Union
+
+import numpy as np
+import vqf
+from scipy.spatial.transform import Rotation
+
+from . import frames
+
+METHODS = ('paper', 'ecompass', 'fused')
+
+ArrayLike = Union[np.ndarray, list, tuple]
+
+_PARALLEL_TOL = 1e-6
+"""Below this |m x up| / |m| the field is taken as vertical (no heading)."""
+
+
+@dataclass
+class OrientationResult:
+    """One orientation estimate.
+
+    ``quat``: sensor -> ENU, (x, y, z, w). ``pitch, yaw, roll``: the paper's
+    angles (for ``paper`` the paper's own values, otherwise the exact angles of
+    ``quat`` from ``frames.angles_from_rotation``). ``valid``: the estimate
+    rests on real accelerometer and magnetometer data (False for the defined
+    fallbacks described by each method). ``fallback``: ``fused`` had no usable
+    gyroscope sample and returned the ``ecompass`` estimate instead.
+    """
+
+    quat: np.ndarray
+    pitch: float
+    yaw: float
+    roll: float
+    valid: bool
+    fallback: bool = False
+
+
+def _one_row(x: Optional[ArrayLike], name: str) -> np.ndarray:
+    """One (3,) sample as a (1, 3) row; None becomes a NaN row (= missing)."""
+    if x is None:
+        return np.full((1, 3), np.nan)
+    a = np.asarray(x, dtype=float)
+    if a.shape != (3,):
+        raise ValueError(f'{name} must have shape (3,), got {a.shape}')
+    return a.reshape(1, 3)
+
+
+def _rows3(x: Optional[ArrayLike], name: str, n: Optional[int]) -> Optional[np.ndarray]:
+    """An (n, 3) float array (None stays None); checks the shape."""
+    if x is None:
+        return None
+    a = np.asarray(x, dtype=float)
+    if a.ndim != 2 or a.shape[1] != 3 or (n is not None and a.shape[0] != n):
+        want = '(n, 3)' if n is None else f'({n}, 3)'
+        raise ValueError(f'{name} must have shape {want}, got {a.shape}')
+    return a
+
+
+def _dt_rows(dt: Union[float, ArrayLike], n: int) -> np.ndarray:
+    """dt as an (n,) array (a scalar is repeated)."""
+    d = np.asarray(dt, dtype=float)
+    if d.ndim == 0:
+        return np.full(n, float(d))
+    if d.shape != (n,):
+        raise ValueError(f'dt must be a float or have shape ({n},), got {d.shape}')
+    return d
+
+
+def _finite_rows(a: Optional[np.ndarray], n: int) -> np.ndarray:
+    """Boolean (n,): which rows are present and finite."""
+    if a is None:
+        return np.zeros(n, dtype=bool)
+    return np.all(np.isfinite(a), axis=1)
+
+
+def _window_sum(w: np.ndarray) -> np.ndarray:
+    """Sum over the last axis in a fixed left-to-right order (bit-identical
+    for one window or many)."""
+    s = w[..., 0].copy()
+    for j in range(1, w.shape[-1]):
+        s = s + w[..., j]
+    return s
+
+
+class _History:
+    """The last N finite (3,) samples of one channel, with the window means the
+    streaming and batch paths share."""
+
+    def __init__(self, size: int) -> None:
+        if int(size) < 1:
+            raise ValueError(f'history_size must be >= 1, got {size}')
+        self.size = int(size)
+        self.rows: deque = deque(maxlen=self.size)
+
+    def clear(self) -> None:
+        self.rows.clear()
+
+    def means(self, a: Optional[np.ndarray], ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Window means after each of the rows of ``a`` (finite where ``ok``),
+        continuing from and then updating the stored history.
+
+        Returns (mean (n, 3), count (n,)); mean is 0 where count is 0.
+        """
+        N = self.size
+        old = np.array(self.rows, dtype=float).reshape(-1, 3)
+        new = a[ok] if a is not None else np.zeros((0, 3))
+        # N leading zeros: window k holds the last min(k, N) samples, zero-padded
+        seq = np.concatenate([np.zeros((N, 3)), old, new])
+        k = len(old) + np.cumsum(ok)  # finite samples so far, after each row
+        win = np.lib.stride_tricks.sliding_window_view(seq, N, axis=0)  # (m + 1, 3, N)
+        sums = _window_sum(win[k])
+        count = np.minimum(k, N)
+        with np.errstate(over='ignore', invalid='ignore'):
+            mean = sums / np.maximum(count, 1)[:, None]
+        bad = ~np.all(np.isfinite(mean), axis=1)  # overflow of huge inputs
+        mean[bad] = 0.0
+        count = np.where(bad, 0, count)
+        self.rows.extend(new[-N:])
+        return mean, count
+
+
+def _quat_from_matrix(R: np.ndarray) -> np.ndarray:
+    """(n, 3, 3) rotations -> (n, 4) quaternions (x, y, z, w)."""
+    return Rotation.from_matrix(R).as_quat()
+
+
+def _safe_unit(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rows of v normalised, 0 where the norm is 0; also returns the norms."""
+    norm = np.linalg.norm(v, axis=-1)
+    unit = np.where((norm > 0)[..., None], v / np.where(norm > 0, norm, 1.0)[..., None], 0.0)
+    return unit, norm
+
+
+class _MeanMethod:
+    """Shared part of the two methods on N-sample means."""
+
+    def __init__(self, history_size: int) -> None:
+        self._acc = _History(history_size)
+        self._mag = _History(history_size)
+
+    def reset(self) -> None:
+        """Forget the sample history."""
+        self._acc.clear()
+        self._mag.clear()
+
+    def update(self, accel: ArrayLike, mag: Optional[ArrayLike] = None,
+               gyro: Optional[ArrayLike] = None, dt: float = 0.0) -> OrientationResult:
+        """One sample -> the estimate on the last N samples (gyro, dt unused)."""
+        out = self.batch(_one_row(accel, 'accel'), None if mag is None else _one_row(mag, 'mag'))
+        return OrientationResult(out['quat'][0], float(out['pitch'][0]), float(out['yaw'][0]),
+                                 float(out['roll'][0]), bool(out['valid'][0]))
+
+    def batch(self, accel: ArrayLike, mag: Optional[ArrayLike],
+              gyro: Optional[ArrayLike] = None, dt: Union[float, ArrayLike] = 0.0) -> dict:
+        """n samples at once: the same numbers as n calls of ``update``
+        (non-finite rows count as missing; gyro and dt are unused).
+
+        Returns a dict of arrays: quat (n, 4), pitch, yaw, roll (n,), valid (n,).
+        """
+        acc = _rows3(accel, 'accel', None)
+        n = acc.shape[0]
+        mg = _rows3(mag, 'mag', n)
+        acc_ok = _finite_rows(acc, n)
+        mag_ok = _finite_rows(mg, n)
+        a_mean, a_cnt = self._acc.means(acc, acc_ok)
+        m_mean, m_cnt = self._mag.means(mg, mag_ok)
+        return self._solve(a_mean, a_cnt > 0, m_mean, m_cnt > 0)
+
+    def _solve(self, a_mean: np.ndarray, has_a: np.ndarray, m_mean: np.ndarray,
+               has_m: np.ndarray) -> dict:
+        raise NotImplementedError
+
+
+class PaperMethod(_MeanMethod):
+    """The WIMU paper's equations, exactly as written.
+
+    On g = -mean(accel) / G0 (not renormalised) and m = mean(mag) / |mean(mag)|:
+    ``pitch = acos(g_x)``, ``roll = asin(g_y / sin(pitch))``,
+    ``yaw = atan((m_y cos(roll) - m_z sin(roll)) / (m_x + cos(Theta) cos(pitch)))``
+    with Theta the magnetic inclination. Exact only for a horizontal segment
+    (pitch = 90 deg) with |yaw| < 90 deg and |roll| <= 90 deg at Theta = 41 deg
+    geometry; elsewhere the paper's simplifications give errors by design.
+
+    Defined outputs where the formulas break:
+    - g_x outside [-1, 1] is clipped, so |g| > 1 gives pitch 0 or pi.
+    - |sin(pitch)| < frames.SINGULAR_SIN_PITCH (segment vertical): roll = 0.
+    - g_y / sin(pitch) outside [-1, 1] is clipped: roll = +-pi/2.
+    - yaw denominator exactly 0: yaw = sign(numerator) * pi/2 (0 if both are 0).
+    - no accelerometer data or zero mean: g = 0, so pitch = pi/2, roll = 0.
+    - no magnetometer data or zero mean: m = 0, so yaw = 0.
+    ``valid`` is False in the last two cases. The quaternion is
+    ``frames.rotation_from_angles(pitch, yaw, roll)``.
+    """
+
+    def __init__(self, history_size: int = 5, magnetic_inclination_deg: float = 41.0) -> None:
+        super().__init__(history_size)
+        self.cos_theta = float(np.cos(np.radians(magnetic_inclination_deg)))
+
+    def _solve(self, a_mean, has_a, m_mean, has_m) -> dict:
+        g = -a_mean / frames.G0
+        m, m_norm = _safe_unit(m_mean)
+        pitch = np.arccos(np.clip(g[:, 0], -1.0, 1.0))
+        sp = np.sin(pitch)
+        ratio = np.clip(g[:, 1] / np.where(np.abs(sp) < frames.SINGULAR_SIN_PITCH, 1.0, sp),
+                        -1.0, 1.0)
+        roll = np.where(np.abs(sp) < frames.SINGULAR_SIN_PITCH, 0.0, np.arcsin(ratio))
+        num = m[:, 1] * np.cos(roll) - m[:, 2] * np.sin(roll)
+        den = m[:, 0] + self.cos_theta * np.cos(pitch)
+        with np.errstate(over='ignore'):
+            q = num / np.where(den == 0.0, 1.0, den)
+        yaw = np.where(den == 0.0, np.sign(num) * (np.pi / 2), np.arctan(q))
+        a_norm = np.linalg.norm(a_mean, axis=1)
+        valid = has_a & (a_norm > 0) & has_m & (m_norm > 0)
+        quat = _quat_from_matrix(frames.rotation_from_angles(pitch, yaw, roll))
+        return {'quat': quat, 'pitch': pitch, 'yaw': yaw, 'roll': roll, 'valid': valid}
+
+
+def _tilt_only(up: np.ndarray) -> np.ndarray:
+    """Rotations with the attitude of ``up`` (unit, sensor frame) and yaw 0."""
+    g = -up
+    pitch = np.arccos(np.clip(g[:, 0], -1.0, 1.0))
+    vertical = np.hypot(g[:, 1], g[:, 2]) < frames.SINGULAR_SIN_PITCH
+    roll = np.where(vertical, 0.0, np.arctan2(g[:, 1], g[:, 2]))
+    return frames.rotation_from_angles(pitch, np.zeros_like(pitch), roll)
+
+
+class EcompassMethod(_MeanMethod):
+    """Exact accelerometer + magnetometer orientation (TRIAD) on N-sample means.
+
+    Up = mean(accel) / |mean(accel)|, east = m x up, north = up x east; these
+    are the rows of R (sensor -> ENU). Exact in every orientation for a static
+    sensor and independent of the magnetic inclination.
+
+    Defined outputs where it cannot work (``valid`` False):
+    - no accelerometer data or zero mean: R = frames.rotation_from_angles(0, 0, 0).
+    - no magnetometer data, zero mean or a field parallel to gravity: the
+      accelerometer attitude with yaw 0 (roll 0 if the segment is vertical).
+    """
+
+    def _solve(self, a_mean, has_a, m_mean, has_m) -> dict:
+        up, a_norm = _safe_unit(a_mean)
+        east_raw = np.cross(m_mean, up)
+        e_norm = np.linalg.norm(east_raw, axis=1)
+        m_norm = np.linalg.norm(m_mean, axis=1)
+        has_up = has_a & (a_norm > 0)
+        has_head = has_up & has_m & (e_norm > _PARALLEL_TOL * m_norm) & (m_norm > 0)
+        east = east_raw / np.where(has_head, e_norm, 1.0)[:, None]
+        north = np.cross(up, east)
+        R = np.stack([east, north, up], axis=1)
+        R = np.where(has_head[:, None, None], R, _tilt_only(np.where(has_up[:, None], up, [-1.0, 0, 0])))
+        pitch, yaw, roll = frames.angles_from_rotation(R)
+        return {'quat': _quat_from_matrix(R), 'pitch': pitch, 'yaw': yaw, 'roll': roll,
+                'valid': has_head}
+
+
+class FusedMethod:
+    """Gyro + accel + mag fusion with VQF (Laidig and Seel 2023).
+
+    Rest detection, gyro bias estimation and magnetic disturbance rejection are
+    on. VQF's 9D quaternion is already sensor -> ENU (x east, z up, heading from
+    the horizontal field), so only the component order changes (w, x, y, z) ->
+    (x, y, z, w). VQF runs at a fixed sample time: ``sample_time`` if given,
+    otherwise the first ``dt`` seen; a sample with a different ``dt`` has its
+    gyro scaled by dt / sample_time so the integrated rotation stays right.
+    Non-finite or missing accel/mag samples are passed as (0, 0, 0), which
+    VQF skips. ``history_size`` is used only by the ``ecompass`` fallback; the
+    inclination is not used.
+
+    Without a usable gyro sample (None or not finite) the result is the
+    ``ecompass`` estimate with ``fallback`` True, and VQF is not updated.
+    ``valid``: this sample's accel and mag were present and finite (VQF output)
+    or the ecompass ``valid`` (fallback).
+    """
+
+    def __init__(self, history_size: int = 5, sample_time: Optional[float] = None,
+                 tau_acc: float = 3.0, tau_mag: float = 9.0) -> None:
+        if sample_time is not None and not sample_time > 0:
+            raise ValueError(f'sample_time must be > 0, got {sample_time}')
+        self.sample_time = sample_time
+        self.tau_acc = float(tau_acc)
+        self.tau_mag = float(tau_mag)
+        self._ecompass = EcompassMethod(history_size)
+        self._vqf: Optional[vqf.VQF] = None
+        self._ts: Optional[float] = None
+
+    def reset(self) -> None:
+        """Restart the filter and the fallback history."""
+        self._ecompass.reset()
+        self._vqf = None
+        self._ts = None
+
+    def _filter(self, dt: float) -> vqf.VQF:
+        if self._vqf is None:
+            ts = self.sample_time if self.sample_time is not None else dt
+            if not (np.isfinite(ts) and ts > 0):
+                raise ValueError(f'fused: dt must be > 0 for the first gyro sample, got {dt}')
+            self._ts = float(ts)
+            self._vqf = vqf.VQF(self._ts, tauAcc=self.tau_acc, tauMag=self.tau_mag,
+                                restBiasEstEnabled=True, motionBiasEstEnabled=True,
+                                magDistRejectionEnabled=True)
+        return self._vqf
+
+    def update(self, accel: ArrayLike, mag: Optional[ArrayLike] = None,
+               gyro: Optional[ArrayLike] = None, dt: float = 0.0) -> OrientationResult:
+        """One sample -> the current VQF estimate (or the ecompass fallback)."""
+        out = self.batch(_one_row(accel, 'accel'), None if mag is None else _one_row(mag, 'mag'),
+                         _one_row(gyro, 'gyro'), np.array([dt], dtype=float))
+        return OrientationResult(out['quat'][0], float(out['pitch'][0]), float(out['yaw'][0]),
+                                 float(out['roll'][0]), bool(out['valid'][0]),
+                                 bool(out['fallback'][0]))
+
+    def batch(self, accel: ArrayLike, mag: Optional[ArrayLike], gyro: Optional[ArrayLike],
+              dt: Union[float, ArrayLike]) -> dict:
+        """n samples at once (VQF.updateBatch on the gyro rows): the same numbers
+        as n calls of ``update``. Adds ``fallback`` (n,) to the usual arrays."""
+        acc = _rows3(accel, 'accel', None)
+        n = acc.shape[0]
+        mg = _rows3(mag, 'mag', n)
+        gy = _rows3(gyro, 'gyro', n)
+        dts = _dt_rows(dt, n)
+        acc_ok = _finite_rows(acc, n)
+        mag_ok = _finite_rows(mg, n)
+        out = self._ecompass.batch(acc, mg, None, dts)
+        use = _finite_rows(gy, n) & np.isfinite(dts) & (dts > 0)
+        fallback = ~use
+        if np.any(use):
+            f = self._filter(float(dts[use][0]))
+            g_in = np.ascontiguousarray(gy[use] * (dts[use] / self._ts)[:, None])
+            a_in = np.ascontiguousarray(np.where(acc_ok[:, None], acc, 0.0)[use])
+            m_in = (np.ascontiguousarray(np.where(mag_ok[:, None], mg, 0.0)[use]) if mg is not None
+                    else np.zeros((int(use.sum()), 3)))
+            res = f.updateBatch(g_in, a_in, m_in)
+            q = res['quat9D'][:, [1, 2, 3, 0]]
+            out['quat'][use] = q
+            pitch, yaw, roll = frames.angles_from_rotation(Rotation.from_quat(q).as_matrix())
+            out['pitch'][use] = pitch
+            out['yaw'][use] = yaw
+            out['roll'][use] = roll
+            out['valid'][use] = (acc_ok & mag_ok)[use]
+        out['fallback'] = fallback
+        return out
+
+
+def make_method(name: str, history_size: int = 5, magnetic_inclination_deg: float = 41.0,
+                **kw):
+    """The orientation method ``name`` (one of METHODS) as a streaming object.
+
+    Extra keywords: ``fused`` takes ``sample_time``, ``tau_acc``, ``tau_mag``.
+    ``ecompass`` and ``fused`` do not use the inclination.
+    """
+    if name == 'paper':
+        if kw:
+            raise ValueError(f'paper: unknown parameters {sorted(kw)}')
+        return PaperMethod(history_size, magnetic_inclination_deg)
+    if name == 'ecompass':
+        if kw:
+            raise ValueError(f'ecompass: unknown parameters {sorted(kw)}')
+        return EcompassMethod(history_size)
+    if name == 'fused':
+        return FusedMethod(history_size, **kw)
+    raise ValueError(f'unknown orientation method {name!r}; allowed: {", ".join(METHODS)}')
