@@ -1,0 +1,539 @@
+"""Simulated WIMU network: a kinematic arm, Shimmer2r sensors, TinyOS frames (no rclpy).
+
+The arm performs the paper's movement protocols (one joint angle swept with a
+smooth cosine, the others held), or a free combined motion. Truth is the five
+joint angles in the conventions of ``core.frames``::
+
+    R_upper = rotation_from_angles(alpha1, alpha2 + heading, alpha3)
+    R_forearm = forearm_rotation(R_upper, sigma1, sigma2)
+
+Each sensor sees the specific force, angular velocity and magnetic field of
+its body point, converted to 12-bit ADC counts by the Shimmer2r channel models
+with a small per-sensor axis misalignment, white noise and quantisation. The
+samples become the default WIMU packet (INTERFACE.md) inside TinyOS serial
+frames, with optional link faults whose exact counts are reported.
+"""
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass, field
+from typing import Iterator, Optional, Sequence
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from . import frames, framing, shimmer
+from .types import AmPacket
+
+JOINT_SUFFIXES = ('shoulder_elevation', 'shoulder_direction', 'shoulder_rotation',
+                  'elbow_flexion', 'forearm_rotation')
+PROTOCOLS = ('elevation', 'direction', 'rotation', 'flexion', 'pronation', 'free', 'static')
+SPEEDS = ('slow', 'fast')
+SEGMENTS = ('upper_arm', 'forearm')
+AM_ACCEL_MAG = 0x80
+AM_ACCEL_MAG_GYRO = 0x81
+BASE_STATION_ADDR = 0x0000
+RSSI_UNKNOWN = -128
+MAG_COUNT_MIN, MAG_COUNT_MAX = -2048, 2047  # HMC5843 12-bit two's complement output
+MU0_OVER_4PI = 1e-7
+
+_DEG = np.pi / 180.0
+SLOW_PERIOD = 20.0
+"""Seconds per full slow sweep (about 10 s each way)."""
+FAST_PEAK_RATE = 360.0 * _DEG
+"""Peak joint rate of the fast protocols, rad/s."""
+SWEEPS_PER_SESSION = 3
+"""A protocol's default duration is this many full sweeps."""
+
+# Held posture of every sweep (deg): arm forward and horizontal, upper arm turned so
+# the elbow bends in the horizontal plane (forearm across the body). Both sensors then
+# stay far from the pitch 0 / 180 singularity of the paper's formulas.
+BASE_POSTURE_DEG = (90.0, 0.0, -90.0, 90.0, 0.0)
+# protocol -> (joint index, low, high) in deg, and held values that differ from the base
+SWEEPS = {
+    'elevation': (0, 20.0, 160.0, {}),
+    'direction': (1, -60.0, 60.0, {}),
+    'rotation': (2, -60.0, 60.0, {3: 30.0}),
+    'flexion': (3, 10.0, 140.0, {}),
+    'pronation': (4, -70.0, 70.0, {}),
+}
+# free motion: centre, amplitude (deg) and whole cycles per period of each joint
+FREE_CENTRE_DEG = (90.0, 0.0, -60.0, 80.0, 0.0)
+FREE_AMPLITUDE_DEG = (45.0, 45.0, 30.0, 45.0, 60.0)
+FREE_CYCLES = (2, 3, 5, 4, 7)
+FREE_SLOW_PERIOD = 120.0
+
+
+def joint_names(side: str = 'right') -> list[str]:
+    """The five JointState names of one arm, in the angle vector's order."""
+    return [f'{side}_{s}' for s in JOINT_SUFFIXES]
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """Sampled truth: times (n,), joint angles (n, 5) rad, sensor rotations (n, 3, 3)."""
+
+    t: np.ndarray
+    angles: np.ndarray
+    R_upper: np.ndarray
+    R_forearm: np.ndarray
+
+
+class ArmTrajectory:
+    """Continuous joint-angle trajectory of one protocol; evaluate at any time.
+
+    ``heading`` (rad) is the subject's facing direction CCW from north, added
+    to alpha2 in the upper-arm rotation; the truth alpha2 stays relative to it.
+    ``side='left'`` mirrors the motion (alpha2, alpha3, sigma2 negated).
+    """
+
+    def __init__(self, name: str, speed: str = 'slow', side: str = 'right', heading: float = 0.0):
+        if name not in PROTOCOLS:
+            raise ValueError(f'unknown protocol {name!r}; choose one of {", ".join(PROTOCOLS)}')
+        if speed not in SPEEDS:
+            raise ValueError(f'unknown speed {speed!r}; choose slow or fast')
+        if side not in ('right', 'left'):
+            raise ValueError(f'unknown side {side!r}; choose right or left')
+        self.name, self.speed, self.side, self.heading = name, speed, side, float(heading)
+        self._mirror = np.array([1.0, -1.0, -1.0, 1.0, -1.0]) if side == 'left' else np.ones(5)
+        if name in SWEEPS:
+            idx, lo, hi, held = SWEEPS[name]
+            amplitude = 0.5 * (hi - lo) * _DEG
+            self.period = SLOW_PERIOD if speed == 'slow' else 2 * np.pi * amplitude / FAST_PEAK_RATE
+            self._centre = np.radians(BASE_POSTURE_DEG)
+            for j, v in held.items():
+                self._centre[j] = v * _DEG
+            self._centre[idx] = 0.5 * (lo + hi) * _DEG
+            self._amplitude = np.zeros(5)
+            self._amplitude[idx] = amplitude
+            self._cycles = np.ones(5)
+        elif name == 'free':
+            self._centre = np.radians(FREE_CENTRE_DEG)
+            self._amplitude = np.radians(FREE_AMPLITUDE_DEG)
+            self._cycles = np.array(FREE_CYCLES, dtype=float)
+            self.period = FREE_SLOW_PERIOD
+            if speed == 'fast':  # rates scale with 1/period: the faster sensor peaks at FAST_PEAK_RATE
+                self.period *= self._peak_sensor_rate() / FAST_PEAK_RATE
+        else:  # static
+            self._centre = np.radians(BASE_POSTURE_DEG)
+            self._amplitude = np.zeros(5)
+            self._cycles = np.ones(5)
+            self.period = SLOW_PERIOD
+        self.default_duration = SWEEPS_PER_SESSION * self.period if name != 'free' else self.period
+
+    def _peak_sensor_rate(self, n: int = 4000) -> float:
+        """Largest angular speed (rad/s) of either segment over one period."""
+        t = np.linspace(0.0, self.period, n)
+        h = 1e-4 * self.period
+        peak = 0.0
+        for before, after in zip(self.rotations(t - h), self.rotations(t + h)):
+            rel = Rotation.from_matrix(np.swapaxes(before, -1, -2) @ after)
+            peak = max(peak, float(np.max(rel.magnitude())) / (2 * h))
+        return peak
+
+    def angles(self, t) -> np.ndarray:
+        """Joint angles (..., 5) at times t: each starts at rest at centre - amplitude."""
+        t = np.asarray(t, dtype=float)[..., None]
+        phase = 2 * np.pi * self._cycles * t / self.period
+        return self._mirror * (self._centre - self._amplitude * np.cos(phase))
+
+    def rotations(self, t) -> tuple[np.ndarray, np.ndarray]:
+        """Sensor-to-ENU rotations (R_upper, R_forearm) at times t."""
+        return rotations_from_angles(self.angles(t), self.heading)
+
+    def sample(self, duration: Optional[float] = None, rate_hz: float = 20.0, t0: float = 0.0) -> Trajectory:
+        """Sample ``duration`` seconds (default: the protocol's) at ``rate_hz`` from t0."""
+        t = sample_times(self.default_duration if duration is None else duration, rate_hz, t0)
+        angles = self.angles(t)
+        R_u, R_f = rotations_from_angles(angles, self.heading)
+        return Trajectory(t, angles, R_u, R_f)
+
+
+def rotations_from_angles(angles, heading: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """(R_upper, R_forearm) of joint angles (..., 5) for a subject facing ``heading``."""
+    a = np.asarray(angles, dtype=float)
+    R_u = frames.rotation_from_angles(a[..., 0], a[..., 1] + heading, a[..., 2])
+    return R_u, frames.forearm_rotation(R_u, a[..., 3], a[..., 4])
+
+
+def sample_times(duration: float, rate_hz: float, t0: float = 0.0) -> np.ndarray:
+    """Sample instants t0, t0 + 1/rate, ... strictly before t0 + duration."""
+    if rate_hz <= 0:
+        raise ValueError(f'rate_hz must be positive, got {rate_hz}')
+    if duration < 0:
+        raise ValueError(f'duration must be >= 0, got {duration}')
+    n = int(np.ceil(duration * rate_hz - 1e-9))
+    return t0 + np.arange(n) / rate_hz
+
+
+def protocol(name: str, speed: str = 'slow', duration: Optional[float] = None, rate_hz: float = 20.0,
+             side: str = 'right', heading: float = 0.0) -> Trajectory:
+    """Sampled truth of one protocol (see ``ArmTrajectory``)."""
+    return ArmTrajectory(name, speed, side, heading).sample(duration, rate_hz)
+
+
+@dataclass(frozen=True)
+class Arm:
+    """Segment lengths and sensor places (m): shoulder fixed at the world origin."""
+
+    upper_length: float = 0.30
+    forearm_length: float = 0.27
+    upper_sensor: float = 0.25
+    """Distance of the upper-arm sensor from the shoulder, along the segment."""
+    forearm_sensor: float = 0.22
+    """Distance of the forearm sensor from the elbow, along the segment."""
+
+    def sensor_position(self, segment: str, R_upper: np.ndarray, R_forearm: np.ndarray) -> np.ndarray:
+        """World position (..., 3) of the sensor on ``segment``."""
+        x_u = R_upper[..., :, 0]
+        if segment == 'upper_arm':
+            return self.upper_sensor * x_u
+        return self.upper_length * x_u + self.forearm_sensor * R_forearm[..., :, 0]
+
+
+@dataclass(frozen=True)
+class Disturbance:
+    """Extra magnetic field near some sensors during [t0, t1).
+
+    ``field`` is a uniform ENU field (tesla); a dipole adds
+    mu0/4pi (3 r (m.r) / |r|^5 - m / |r|^3) of moment ``dipole_moment`` (A m^2)
+    at world point ``dipole_position`` (m). ``node_ids`` empty = every sensor.
+    """
+
+    t0: float
+    t1: float
+    field: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    dipole_position: Optional[tuple[float, float, float]] = None
+    dipole_moment: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    node_ids: tuple[int, ...] = ()
+
+    def added_field(self, t: np.ndarray, position: np.ndarray) -> np.ndarray:
+        """ENU field (n, 3) this disturbance adds at times t (n,) and positions (n, 3)."""
+        out = np.zeros_like(position)
+        active = (t >= self.t0) & (t < self.t1)
+        out[active] += np.asarray(self.field, dtype=float)
+        if self.dipole_position is not None:
+            r = position[active] - np.asarray(self.dipole_position, dtype=float)
+            d = np.linalg.norm(r, axis=-1, keepdims=True)
+            m = np.asarray(self.dipole_moment, dtype=float)
+            out[active] += MU0_OVER_4PI * (3 * r * (r @ m)[:, None] / d ** 5 - m / d ** 3)
+        return out
+
+
+@dataclass(frozen=True)
+class SensorReadings:
+    """What a sensor's body point experiences, in its own frame (SI, REP 145)."""
+
+    R: np.ndarray        # (n, 3, 3) sensor -> ENU
+    accel: np.ndarray    # (n, 3) specific force, m/s^2
+    gyro: np.ndarray     # (n, 3) angular velocity, rad/s
+    mag: np.ndarray      # (n, 3) magnetic field, tesla
+
+
+@dataclass(frozen=True)
+class RawCounts:
+    """A sensor's ADC counts per sample (int arrays) and its packet fields."""
+
+    accel: np.ndarray                 # (n, 3) 0..4095
+    mag: np.ndarray                   # (n, 3) -2048..2047
+    gyro: Optional[np.ndarray]        # (n, 3) 0..4095, or None without gyro
+    packet_number: np.ndarray         # (n,) uint16
+    rssi: np.ndarray                  # (n,) int8 dBm
+
+
+def segment_motion(traj: ArmTrajectory, arm: Arm, segment: str, t: np.ndarray,
+                   h: float = 1e-3) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(R, position, body angular velocity, specific force) of a segment's sensor.
+
+    Derivatives are central differences of the analytic trajectory with step h:
+    omega = rotvec(R(t-h)^T R(t+h)) / 2h, a = (p(t+h) - 2 p(t) + p(t-h)) / h^2,
+    specific force f = R^T (a + (0, 0, G0)).
+    """
+    if segment not in SEGMENTS:
+        raise ValueError(f'unknown segment {segment!r}; choose one of {", ".join(SEGMENTS)}')
+    k = 0 if segment == 'upper_arm' else 1
+    rots = {}
+    pos = {}
+    for off in (-h, 0.0, h):
+        Ru, Rf = traj.rotations(t + off)
+        rots[off] = (Ru, Rf)[k]
+        pos[off] = arm.sensor_position(segment, Ru, Rf)
+    R = rots[0.0]
+    dR = np.swapaxes(rots[-h], -1, -2) @ rots[h]
+    omega = Rotation.from_matrix(dR.reshape(-1, 3, 3)).as_rotvec().reshape(t.shape + (3,)) / (2 * h)
+    acc = (pos[h] - 2 * pos[0.0] + pos[-h]) / h ** 2
+    acc[..., 2] += frames.G0
+    f = np.einsum('...ji,...j->...i', R, acc)
+    return R, pos[0.0], omega, f
+
+
+@dataclass
+class SensorSim:
+    """One simulated Shimmer2r worn on a segment.
+
+    ``misalignment_deg``: size of a fixed random rotation (seeded) between the
+    sensor frame and the chips' nominal axes. Noise is white, in counts.
+    """
+
+    node_id: int
+    segment: str
+    name: str
+    accel_model: shimmer.ChannelModel = shimmer.ACCEL_1_5G
+    seed: int = 0
+    misalignment_deg: float = 1.0
+    accel_noise: float = 2.0
+    mag_noise: float = 2.0
+    gyro_noise: float = 1.0
+    misalignment: np.ndarray = field(init=False)
+
+    def __post_init__(self) -> None:
+        if self.segment not in SEGMENTS:
+            raise ValueError(f'sensor {self.node_id}: unknown segment {self.segment!r}')
+        rng = np.random.default_rng([self.seed, self.node_id, 0])
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        self.misalignment = Rotation.from_rotvec(axis * self.misalignment_deg * _DEG).as_matrix()
+
+    def readings(self, traj: ArmTrajectory, arm: Arm, t: np.ndarray, b_world: np.ndarray,
+                 disturbances: Sequence[Disturbance] = ()) -> SensorReadings:
+        """SI truth at times t in the sensor frame (field ``b_world`` ENU, tesla)."""
+        R, p, omega, f = segment_motion(traj, arm, self.segment, t)
+        B = np.broadcast_to(b_world, p.shape).copy()
+        for d in disturbances:
+            if not d.node_ids or self.node_id in d.node_ids:
+                B += d.added_field(t, p)
+        mag = np.einsum('...ji,...j->...i', R, B)
+        return SensorReadings(R, f, omega, mag)
+
+    def counts(self, si: SensorReadings, rng: np.random.Generator, gyro: bool) -> tuple:
+        """(accel, mag, gyro or None) integer counts: misaligned, noisy, rounded, clipped."""
+        M = self.misalignment
+
+        def adc(model: shimmer.ChannelModel, v: np.ndarray, noise: float, lo: int, hi: int) -> np.ndarray:
+            raw = model.to_raw(v @ M.T) + rng.normal(0.0, noise, v.shape)
+            return np.clip(np.rint(raw), lo, hi).astype(np.int64)
+
+        accel = adc(self.accel_model, si.accel, self.accel_noise, 0, shimmer.ADC_MAX)
+        mag = adc(shimmer.MAG, si.mag, self.mag_noise, MAG_COUNT_MIN, MAG_COUNT_MAX)
+        gyr = adc(shimmer.GYRO, si.gyro, self.gyro_noise, 0, shimmer.ADC_MAX) if gyro else None
+        return accel, mag, gyr
+
+
+def encode_payload(packet_number: int, rssi: int, accel: Sequence[int], mag: Sequence[int],
+                   gyro: Optional[Sequence[int]] = None) -> bytes:
+    """The default WIMU payload (big-endian): number, RSSI, accel, mag[, gyro]."""
+    out = struct.pack('>Hb3H3h', packet_number & 0xFFFF, int(rssi), *(int(v) for v in accel),
+                      *(int(v) for v in mag))
+    if gyro is not None:
+        out += struct.pack('>3H', *(int(v) for v in gyro))
+    return out
+
+
+@dataclass(frozen=True)
+class Faults:
+    """Link faults to inject. Probabilities are per frame; windows are [t0, t1).
+
+    ``outages``: (t0, t1) silences the whole link, (t0, t1, node_id) one sensor.
+    ``weak_signal``: (t0, t1, dbm) sets every RSSI near dbm in the window.
+    Garbage bursts never contain 7E/7D and never pass the CRC, so a deframer
+    sees each as exactly one rejected frame.
+    """
+
+    garbage_prob: float = 0.0
+    garbage_len: tuple[int, int] = (4, 24)
+    bad_crc_prob: float = 0.0
+    drop_prob: float = 0.0
+    outages: tuple[tuple, ...] = ()
+    weak_signal: tuple[tuple[float, float, float], ...] = ()
+
+
+@dataclass
+class FaultCounts:
+    """Exactly what was injected."""
+
+    garbage_bursts: int = 0
+    garbage_bytes: int = 0
+    bad_crc: int = 0
+    dropped: int = 0
+    outage: int = 0
+
+
+@dataclass(frozen=True)
+class WireItem:
+    """Bytes on the serial link at time t: kind 'frame', 'bad_crc' or 'garbage'."""
+
+    t: float
+    kind: str
+    node_id: Optional[int]
+    data: bytes
+
+
+@dataclass
+class Session:
+    """A simulated recording: truth, per-sensor SI and counts, packets and wire bytes."""
+
+    protocol: str
+    speed: str
+    rate_hz: float
+    side: str
+    t: np.ndarray
+    angles: np.ndarray
+    sensors: list[SensorSim]
+    truth_si: dict[int, SensorReadings]
+    raw: dict[int, RawCounts]
+    packets: list[tuple[float, int, AmPacket]]
+    wire: list[WireItem]
+    faults: FaultCounts
+    am_type: int
+
+    @property
+    def joint_names(self) -> list[str]:
+        return joint_names(self.side)
+
+    def frames_bytes(self) -> Iterator[tuple[float, bytes]]:
+        """(t, bytes) of every wire item in order (frames, bad frames, garbage)."""
+        for item in self.wire:
+            yield item.t, item.data
+
+    def ticks(self) -> Iterator[tuple[float, bytes, np.ndarray]]:
+        """Per sample: (t, all wire bytes of that instant, truth angles (5,))."""
+        k = 0
+        n = len(self.wire)
+        for i, t in enumerate(self.t):
+            chunk = bytearray()
+            while k < n and self.wire[k].t <= t:
+                chunk += self.wire[k].data
+                k += 1
+            yield float(t), bytes(chunk), self.angles[i]
+
+
+def _garbage(rng: np.random.Generator, lo: int, hi: int) -> bytes:
+    """Random bytes without 7E/7D whose last two bytes are not their CRC."""
+    allowed = np.array([b for b in range(256) if b not in (framing.FLAG, framing.ESCAPE)], dtype=np.uint8)
+    while True:
+        data = bytes(rng.choice(allowed, size=int(rng.integers(lo, hi + 1))))
+        if len(data) < 3 or framing.crc16(data[:-2]) != data[-2] | (data[-1] << 8):
+            return data
+
+
+def _bad_crc_frame(pkt: AmPacket) -> bytes:
+    body = bytes([framing.PROTO_PACKET_NOACK]) + framing.encode_am(pkt)
+    crc = framing.crc16(body) ^ 0x5A5A
+    return bytes([framing.FLAG]) + framing.escape(body + bytes([crc & 0xFF, crc >> 8])) + bytes([framing.FLAG])
+
+
+def default_sensors(n: int = 2, node_ids: Optional[Sequence[int]] = None, fast: bool = False,
+                    seed: int = 0) -> list[SensorSim]:
+    """Sensor 1 on the upper arm, 2 on the forearm; extra ones alternate segments.
+
+    ``node_ids`` gives the ids in order (default 1..n); names are ``upper_arm``
+    and ``forearm`` for the first two, ``<segment>_<id>`` for the copies.
+    """
+    if not 1 <= n <= 64:
+        raise ValueError(f'sensors must be 1..64, got {n}')
+    ids = list(range(1, n + 1)) if node_ids is None else [int(i) for i in node_ids]
+    if len(ids) != n or len(set(ids)) != n or not all(0 < i < 0xFFFF for i in ids):
+        raise ValueError(f'node_ids must be {n} distinct ids in 1..65534, got {ids}')
+    model = shimmer.ACCEL_6G if fast else shimmer.ACCEL_1_5G
+    out = []
+    for k, nid in enumerate(ids):
+        segment = SEGMENTS[k % 2]
+        name = segment if k < 2 else f'{segment}_{nid}'
+        out.append(SensorSim(nid, segment, name, accel_model=model, seed=seed))
+    return out
+
+
+def simulate_session(protocol: str = 'free', duration: Optional[float] = None, rate_hz: float = 20.0,
+                     sensors: int | Sequence[SensorSim] = 2, gyro: bool = False, seed: int = 0,
+                     side: str = 'right', disturbance: Disturbance | Sequence[Disturbance] | None = None,
+                     faults: Optional[Faults] = None, speed: str = 'slow', heading: float = 0.0,
+                     inclination_deg: float = 41.0, field_strength: float = 45e-6,
+                     rssi_dbm: float = -60.0, arm: Arm = Arm(), t0: float = 0.0,
+                     packet_start: int | dict[int, int] = 0, chunk: int = 0) -> Session:
+    """Simulate the network for one protocol. Same arguments (and seed), same bytes.
+
+    Sensors sample together at t0 + k / rate_hz; each sample is one packet per
+    sensor, framed in sensor order. The trajectory and the disturbance and
+    fault windows use the same clock, so a session from ``t0`` continues one
+    that ended there; ``packet_start`` sets the first packet number
+    (one for all or per node id) and ``chunk`` picks a fresh noise stream, so
+    consecutive chunks continue one another (``stream_sessions``).
+    """
+    traj = ArmTrajectory(protocol, speed, side, heading)
+    t = sample_times(traj.default_duration if duration is None else duration, rate_hz, t0)
+    sims = default_sensors(sensors, fast=speed == 'fast', seed=seed) if isinstance(sensors, int) else list(sensors)
+    dist = () if disturbance is None else (disturbance,) if isinstance(disturbance, Disturbance) else tuple(disturbance)
+    b_world = frames.earth_field(inclination_deg * _DEG, field_strength)
+    am_type = AM_ACCEL_MAG_GYRO if gyro else AM_ACCEL_MAG
+    faults = faults or Faults()
+    counts_by_fault = FaultCounts()
+    truth_si: dict[int, SensorReadings] = {}
+    raw: dict[int, RawCounts] = {}
+    n = len(t)
+    for s in sims:
+        si = s.readings(traj, arm, t, b_world, dist)
+        rng = np.random.default_rng([seed, s.node_id, 1, chunk])
+        accel, mag, gyr = s.counts(si, rng, gyro)
+        start = packet_start.get(s.node_id, 0) if isinstance(packet_start, dict) else packet_start
+        numbers = (start + np.arange(n)) % 65536
+        level = np.full(n, float(rssi_dbm))
+        for w0, w1, dbm in faults.weak_signal:
+            level[(t >= w0) & (t < w1)] = dbm
+        rssi = np.clip(np.rint(level + rng.normal(0.0, 1.5, n)), -127, 127).astype(np.int64)
+        truth_si[s.node_id] = si
+        raw[s.node_id] = RawCounts(accel, mag, gyr, numbers, rssi)
+
+    packets: list[tuple[float, int, AmPacket]] = []
+    wire: list[WireItem] = []
+    frng = np.random.default_rng([seed, 0xFA, chunk])
+    length = 21 if gyro else 15
+    for i in range(n):
+        ti = float(t[i])
+        for s in sims:
+            r = raw[s.node_id]
+            payload = encode_payload(int(r.packet_number[i]), int(r.rssi[i]), r.accel[i], r.mag[i],
+                                     None if r.gyro is None else r.gyro[i])
+            pkt = AmPacket(BASE_STATION_ADDR, s.node_id, length, framing.DEFAULT_GROUP, am_type, payload)
+            packets.append((ti, s.node_id, pkt))
+            if any(o[0] <= ti < o[1] and (len(o) < 3 or o[2] == s.node_id) for o in faults.outages):
+                counts_by_fault.outage += 1
+                continue
+            if faults.drop_prob and frng.random() < faults.drop_prob:
+                counts_by_fault.dropped += 1
+                continue
+            if faults.garbage_prob and frng.random() < faults.garbage_prob:
+                junk = _garbage(frng, *faults.garbage_len)
+                counts_by_fault.garbage_bursts += 1
+                counts_by_fault.garbage_bytes += len(junk)
+                wire.append(WireItem(ti, 'garbage', None, junk))
+            if faults.bad_crc_prob and frng.random() < faults.bad_crc_prob:
+                counts_by_fault.bad_crc += 1
+                wire.append(WireItem(ti, 'bad_crc', s.node_id, _bad_crc_frame(pkt)))
+            else:
+                wire.append(WireItem(ti, 'frame', s.node_id, framing.frame_am(pkt)))
+    return Session(protocol, speed, rate_hz, side, t, traj.angles(t), sims, truth_si, raw,
+                   packets, wire, counts_by_fault, am_type)
+
+
+def stream_sessions(protocol: str = 'free', duration: Optional[float] = None, rate_hz: float = 20.0,
+                    seed: int = 0, **kwargs) -> Iterator[Session]:
+    """Endless consecutive sessions of one protocol: time and packet numbers continue.
+
+    Each chunk lasts ``duration`` (default: the protocol's); the motion is one
+    continuous trajectory, the sensors' misalignments stay fixed and each chunk
+    draws fresh noise.
+    """
+    chunk_len = ArmTrajectory(protocol, kwargs.get('speed', 'slow'), kwargs.get('side', 'right')).default_duration \
+        if duration is None else duration
+    if chunk_len * rate_hz < 1:
+        raise ValueError(f'a chunk of {chunk_len} s at {rate_hz} Hz holds no sample')
+    t0 = 0.0
+    numbers: int | dict[int, int] = kwargs.pop('packet_start', 0)
+    k = 0
+    while True:
+        s = simulate_session(protocol, chunk_len, rate_hz, seed=seed, t0=t0, packet_start=numbers,
+                             chunk=k, **kwargs)
+        yield s
+        numbers = {nid: int(r.packet_number[-1]) + 1 for nid, r in s.raw.items()}
+        t0 += len(s.t) / rate_hz
+        k += 1
