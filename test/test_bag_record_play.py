@@ -1,0 +1,220 @@
+"""`wimu record` and `wimu play` over DDS, between real processes (localhost, own domain)."""
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from wimu_ros.bag import writer as wr
+from wimu_ros.bag.reader import BagReader
+
+# Publishes JointState messages on the topics given as JSON {topic: count}, after
+# each topic (or those in the JSON list argv[2]) has a subscriber; position[0] = message index. Waits for the
+# subscriber's acks, prints "done". With count -1: publishes at 200 Hz forever.
+PUBLISHER = textwrap.dedent('''
+    import json, sys, time
+    import rclpy, rclpy.duration
+    from sensor_msgs.msg import JointState
+    plan = json.loads(sys.argv[1])
+    awaited = json.loads(sys.argv[2]) if len(sys.argv) > 2 else list(plan)
+    rclpy.init()
+    node = rclpy.create_node('test_publisher')
+    pubs = {t: node.create_publisher(JointState, t, 1000) for t in plan}
+    end = time.monotonic() + 30
+    while any(pubs[t].get_subscription_count() == 0 for t in awaited) and time.monotonic() < end:
+        time.sleep(0.05)
+    k = 0
+    while True:
+        live = [t for t, n in plan.items() if n < 0 or k < n]
+        if not live:
+            break
+        for t in live:
+            m = JointState()
+            m.header.stamp.sec = k
+            m.name = ['j']
+            m.position = [float(k)]
+            pubs[t].publish(m)
+        k += 1
+        if k % 50 == 0 or any(n < 0 for n in plan.values()):
+            time.sleep(0.005)
+    for p in pubs.values():
+        p.wait_for_all_acked(rclpy.duration.Duration(seconds=10))
+    print('done', flush=True)
+''')
+
+# Subscribes to the topics in argv[1] (JSON list) until argv[2] messages in all
+# arrived (or 30 s); prints JSON {topic: [[recv_monotonic, position0, stamp_sec], ...]}.
+SUBSCRIBER = textwrap.dedent('''
+    import json, sys, time
+    import rclpy
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import JointState
+    from rosgraph_msgs.msg import Clock
+    topics, want = json.loads(sys.argv[1]), int(sys.argv[2])
+    rclpy.init()
+    node = rclpy.create_node('test_subscriber')
+    got = {t: [] for t in topics}
+    def cb(topic):
+        def f(m):
+            if topic == '/clock':
+                got[topic].append([time.monotonic(), m.clock.sec * 1e9 + m.clock.nanosec, 0])
+            else:
+                got[topic].append([time.monotonic(), m.position[0], m.header.stamp.sec])
+        return f
+    subs = [node.create_subscription(Clock if t == '/clock' else JointState, t, cb(t),
+                                     QoSProfile(depth=1000)) for t in topics]
+    print('ready', flush=True)
+    end = time.monotonic() + 30
+    while sum(len(v) for t, v in got.items() if t != '/clock') < want and time.monotonic() < end:
+        rclpy.spin_once(node, timeout_sec=0.05)
+    print(json.dumps(got), flush=True)
+''')
+
+
+def wimu(args: list[str], env: dict) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, '-m', 'wimu_ros.cli', *args], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def wait_line(proc: subprocess.Popen, stream: str, text: str, timeout: float = 30) -> None:
+    """Read lines from the process's stream until one contains ``text``."""
+    end = time.monotonic() + timeout
+    pipe = getattr(proc, stream)
+    while time.monotonic() < end:
+        line = pipe.readline()
+        if not line:
+            raise AssertionError(f'process ended before printing {text!r}')
+        if text in line:
+            return
+    raise AssertionError(f'no {text!r} within {timeout} s')
+
+
+def parse_counts(stdout: str) -> dict[str, int]:
+    rows = [line.rsplit(None, 1) for line in stdout.strip().splitlines()]
+    return {k.strip(): int(v) for k, v in rows}
+
+
+def test_record_exact_counts(tmp_path, ros_env):
+    out = tmp_path / 'rec.bag'
+    rec = wimu(['record', str(out)], ros_env)
+    wait_line(rec, 'stderr', 'recording to')
+    # the publisher starts after the recorder: its topics are found by the periodic refresh
+    plan = {'/wimu/upper_arm/imu/rpy_test': 600, '/arm/joint_states': 450,
+            '/reference/joint_states': 300, '/not_recorded': 100}
+    expected = {t: n for t, n in plan.items() if t != '/not_recorded'}
+    pub = subprocess.run([sys.executable, '-c', PUBLISHER, json.dumps(plan), json.dumps(list(expected))],
+                         env=ros_env,
+                         capture_output=True, text=True, timeout=60)
+    assert pub.stdout.strip() == 'done', pub.stderr
+    rec.send_signal(signal.SIGINT)
+    stdout, stderr = rec.communicate(timeout=30)
+    assert rec.returncode == 0, stderr
+    assert parse_counts(stdout) == {**expected, 'total': 1350}
+    with BagReader(out) as bag:
+        assert {t: i.count for t, i in bag.topics.items()} == expected
+        for topic, n in expected.items():
+            pos = [m.position[0] for _, _, _, m in bag.messages([topic])]
+            assert pos == [float(k) for k in range(n)], topic
+
+
+def test_sigterm_mid_run_leaves_readable_bag(tmp_path, ros_env):
+    out = tmp_path / 'term.bag'
+    rec = wimu(['record', str(out), '--topics', '/arm/joint_states', '--storage', 'mcap'], ros_env)
+    wait_line(rec, 'stderr', 'recording to')
+    pub = subprocess.Popen([sys.executable, '-c', PUBLISHER, json.dumps({'/arm/joint_states': -1})],
+                           env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        wait_line(rec, 'stderr', 'recording /arm/joint_states')
+        time.sleep(1.5)
+        rec.send_signal(signal.SIGTERM)
+        stdout, stderr = rec.communicate(timeout=30)
+    finally:
+        pub.kill()
+        pub.communicate()
+    assert rec.returncode == 0, stderr
+    counts = parse_counts(stdout)
+    n = counts['/arm/joint_states']
+    assert n > 10
+    with BagReader(out) as bag:
+        assert bag.topics['/arm/joint_states'].count == n
+        pos = [m.position[0] for _, _, _, m in bag.messages()]
+    # what was recorded is a contiguous run of the publisher's sequence from its start
+    assert pos == [float(k) for k in range(n)]
+
+
+def make_play_bag(path: Path) -> list[int]:
+    """/a: 21 messages 50 ms apart; /b: 6 messages 200 ms apart; returns /a's times."""
+    t0 = 5_000_000_000
+    times_a = [t0 + k * 50_000_000 for k in range(21)]
+    with wr.BagWriter(path) as bag:
+        for k, t in enumerate(times_a):
+            bag.write('/a', wr.JOINT_STATE, t, wr.joint_state_msg(t, ['j'], [k]))
+        for k in range(6):
+            t = t0 + k * 200_000_000
+            bag.write('/b', wr.JOINT_STATE, t, wr.joint_state_msg(t, ['j'], [100 + k]))
+    return times_a
+
+
+def run_player_with_subscriber(env, topics, want, play_args):
+    sub = subprocess.Popen([sys.executable, '-c', SUBSCRIBER, json.dumps(topics), str(want)],
+                           env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    wait_line(sub, 'stdout', 'ready')
+    play = wimu(['play', *play_args, '--wait-for-subscribers', '20'], env)
+    out, err = sub.communicate(timeout=60)
+    return play, json.loads(out.strip().splitlines()[-1])
+
+
+def test_play_delivers_everything_with_bag_timing(tmp_path, ros_env):
+    bag = tmp_path / 'p.bag'
+    times_a = make_play_bag(bag)
+    play, got = run_player_with_subscriber(ros_env, ['/a', '/b', '/clock'], 27,
+                                           [str(bag), '--rate', '2', '--clock'])
+    stdout, stderr = play.communicate(timeout=30)
+    assert play.returncode == 0, stderr
+    assert parse_counts(stdout) == {'/a': 21, '/b': 6, 'total': 27}
+    assert [p for _, p, _ in got['/a']] == list(range(21))
+    assert [p for _, p, _ in got['/b']] == [100 + k for k in range(6)]
+    # header stamps are the stored bytes, untouched
+    assert [s for _, _, s in got['/a']] == [t // 1_000_000_000 for t in times_a]
+    # at --rate 2 the 1 s of bag takes at least 0.5 s: the player waits between messages
+    recv = np.array([r for r, _, _ in got['/a']])
+    assert recv[-1] - recv[0] >= 0.45
+    assert np.all(np.diff(recv[::4]) >= 0.08)  # 4 messages = 200 ms of bag = 100 ms
+    clock = [c for _, c, _ in got['/clock']]
+    assert clock == sorted(clock) and clock[-1] == times_a[-1]
+    assert set(times_a) <= set(int(c) for c in clock)
+
+
+def test_play_topic_filter_offset_and_loop(tmp_path, ros_env):
+    bag = tmp_path / 'p.bag'
+    make_play_bag(bag)
+    # /a only, from 0.5 s in: messages 10..20; looped, so the subscriber sees them again
+    play, got = run_player_with_subscriber(ros_env, ['/a', '/b'], 22,
+                                           [str(bag), '--topics', '/a', '--start-offset', '0.5',
+                                            '--rate', '4', '--loop'])
+    play.send_signal(signal.SIGTERM)
+    stdout, stderr = play.communicate(timeout=30)
+    assert play.returncode == 0, stderr
+    assert got['/b'] == []
+    pos = [p for _, p, _ in got['/a']]
+    assert pos[:22] == list(range(10, 21)) * 2
+    counts = parse_counts(stdout)
+    assert set(counts) == {'/a', 'total'} and counts['/a'] >= 22
+
+
+def test_play_rejects_bad_input(tmp_path, ros_env):
+    proc = subprocess.run([sys.executable, '-m', 'wimu_ros.cli', 'play', str(tmp_path / 'none.bag')],
+                          env=ros_env, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 1 and 'none.bag' in proc.stderr
+    bag = tmp_path / 'p.bag'
+    make_play_bag(bag)
+    proc = subprocess.run([sys.executable, '-m', 'wimu_ros.cli', 'play', str(bag), '--topics', '/zz'],
+                          env=ros_env, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 1 and 'no playable topic' in proc.stderr and '/zz' in proc.stderr

@@ -1,0 +1,157 @@
+"""Publishing a bag with its original timing.
+
+Messages go out as the CDR bytes stored in the bag (``publish(bytes)``), at
+bag time scaled by ``rate``. With ``clock`` the bag time is also published on
+/clock (rosgraph_msgs/Clock) before every message and at ``clock_hz`` while
+waiting, for nodes running with use_sim_time.
+"""
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import rclpy
+import rclpy.duration
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rosbags.interfaces import QosDurability
+from rosgraph_msgs.msg import Clock
+
+from wimu_ros.bag.reader import BagReader
+from wimu_ros.bag.recorder import QUEUE_DEPTH, message_class
+
+CLOCK_TOPIC = '/clock'
+
+
+def publisher_qos(offered: Sequence[Any]) -> QoSProfile:
+    """Reliable, deep queue; transient local when the recording says it was latched."""
+    latched = any(getattr(q, 'durability', None) == QosDurability.TRANSIENT_LOCAL
+                  for q in offered)
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=QUEUE_DEPTH,
+                      reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL if latched
+                      else DurabilityPolicy.VOLATILE)
+
+
+class Player:
+    """Publishes the selected topics of an open bag on ``node``."""
+
+    def __init__(self, node: Node, reader: BagReader, patterns: Sequence[str] | None = None,
+                 rate: float = 1.0, start_offset: float = 0.0, clock: bool = False,
+                 clock_hz: float = 100.0, log: Callable[[str], None] | None = None) -> None:
+        if rate <= 0:
+            raise ValueError(f'rate {rate}: must be > 0')
+        if start_offset < 0:
+            raise ValueError(f'start offset {start_offset}: must be >= 0')
+        self.reader = reader
+        self.rate = rate
+        self.start = reader.start_time + int(round(start_offset * 1e9))
+        self.clock_period = 1.0 / clock_hz
+        self.counts: dict[str, int] = {}
+        self._log = log or (lambda text: None)
+        self._pubs: dict[str, Any] = {}
+        for topic in reader.select(patterns):
+            info = reader.topics[topic]
+            cls = message_class(info.msgtype)
+            if cls is None:
+                self._log(f'not playing {topic}: message type {info.msgtype} is not installed')
+                continue
+            self._pubs[topic] = node.create_publisher(cls, topic, publisher_qos(info.offered_qos))
+            self.counts[topic] = 0
+        self._clock = node.create_publisher(Clock, CLOCK_TOPIC, 10) if clock else None
+
+    @property
+    def topics(self) -> list[str]:
+        return sorted(self._pubs)
+
+    def missing_subscribers(self) -> list[str]:
+        """Topics nobody subscribes to (yet)."""
+        return [t for t, p in sorted(self._pubs.items()) if p.get_subscription_count() == 0]
+
+    def wait_for_subscribers(self, timeout: float, stop: threading.Event) -> bool:
+        """Wait until every publisher has a subscriber (or timeout); True if all have."""
+        end = time.monotonic() + timeout
+        while not stop.is_set():
+            if not self.missing_subscribers():
+                return True
+            if time.monotonic() >= end:
+                return False
+            stop.wait(0.05)
+        return False
+
+    def _publish_clock(self, bag_ns: int) -> None:
+        if self._clock is not None:
+            msg = Clock()
+            msg.clock.sec, msg.clock.nanosec = divmod(int(bag_ns), 1_000_000_000)
+            self._clock.publish(msg)
+
+    def _wait_until(self, wall0: float, bag_ns: int, stop: threading.Event) -> None:
+        target = wall0 + (bag_ns - self.start) / 1e9 / self.rate
+        while not stop.is_set():
+            now = time.monotonic()
+            if now >= target:
+                return
+            if self._clock is None:
+                stop.wait(target - now)
+            else:
+                stop.wait(min(target - now, self.clock_period))
+                elapsed = time.monotonic() - wall0
+                self._publish_clock(self.start + int(min(elapsed, target - wall0)
+                                                     * self.rate * 1e9))
+
+    def play_once(self, stop: threading.Event) -> int:
+        """One pass over the bag in real time (scaled by rate); returns messages sent."""
+        sent = 0
+        wall0 = time.monotonic()
+        for topic, _, t, data in self.reader.raw_messages(self._pubs, start=self.start):
+            self._wait_until(wall0, t, stop)
+            if stop.is_set():
+                break
+            self._publish_clock(t)
+            self._pubs[topic].publish(bytes(data))
+            self.counts[topic] += 1
+            sent += 1
+        return sent
+
+    def flush(self, timeout: float = 2.0) -> None:
+        """Wait (bounded) until reliable subscribers acknowledged everything sent."""
+        for pub in self._pubs.values():
+            pub.wait_for_all_acked(rclpy.duration.Duration(seconds=timeout))
+
+
+def play(path: str | Path, patterns: Sequence[str] | None = None, rate: float = 1.0,
+         loop: bool = False, start_offset: float = 0.0, clock: bool = False,
+         wait_for_subscribers: float = 0.0, stop: threading.Event | None = None,
+         log: Callable[[str], None] | None = None) -> dict[str, int]:
+    """Play a bag (repeatedly with ``loop``) until it ends or ``stop`` is set.
+
+    ``wait_for_subscribers``: wait up to that many seconds for every topic to
+    have a subscriber before starting. Returns messages published per topic.
+    """
+    stop = stop or threading.Event()
+    context = rclpy.Context()
+    rclpy.init(context=context, signal_handler_options=rclpy.SignalHandlerOptions.NO)
+    try:
+        node = Node('wimu_play', context=context)
+        with BagReader(path) as reader:
+            player = Player(node, reader, patterns, rate, start_offset, clock, log=log)
+            if not player.topics:
+                raise ValueError(f'{path}: no playable topic matches {list(patterns or [])}')
+            if wait_for_subscribers > 0 and not player.wait_for_subscribers(
+                    wait_for_subscribers, stop):
+                if log:
+                    log('starting without subscribers on: '
+                        + ', '.join(player.missing_subscribers()))
+            while not stop.is_set():
+                sent = player.play_once(stop)
+                if not loop or sent == 0:
+                    break
+            player.flush()
+            counts = dict(player.counts)
+        node.destroy_node()
+    finally:
+        rclpy.shutdown(context=context)
+    return counts

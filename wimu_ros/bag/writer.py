@@ -1,0 +1,183 @@
+"""Writing rosbag2 bags (sqlite3 or mcap) and building the messages wimu_ros writes.
+
+``BagWriter`` adds a connection per topic on first use and counts messages per
+topic. The ``*_msg`` builders make rosbags message objects of the Jazzy types;
+``BagWriter.write`` serialises them with the shared type store, so nothing here
+needs rclpy.
+"""
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+import numpy as np
+from rosbags.rosbag2 import StoragePlugin, Writer
+from rosbags.rosbag2.writer import WriterError
+
+from wimu_ros.bag.typestore import typestore
+
+STORAGES = {'sqlite3': StoragePlugin.SQLITE3, 'mcap': StoragePlugin.MCAP}
+BAG_VERSION = 8
+
+IMU = 'sensor_msgs/msg/Imu'
+MAG = 'sensor_msgs/msg/MagneticField'
+JOINT_STATE = 'sensor_msgs/msg/JointState'
+VECTOR3_STAMPED = 'geometry_msgs/msg/Vector3Stamped'
+CLOCK = 'rosgraph_msgs/msg/Clock'
+
+_UNKNOWN_COV = np.array([-1.0] + [0.0] * 8)
+_ZERO_COV = np.zeros(9)
+
+
+class BagWriter:
+    """A rosbag2 bag being written; use as a context manager (closes on exit).
+
+    ``counts`` holds messages written per topic. Closing on an exception still
+    leaves a complete, readable bag with everything written so far.
+    """
+
+    def __init__(self, path: str | Path, storage: str = 'sqlite3') -> None:
+        if storage not in STORAGES:
+            raise ValueError(f'storage {storage!r}: expected one of {sorted(STORAGES)}')
+        self.path = Path(path)
+        if self.path.exists():
+            raise FileExistsError(f'{self.path}: output bag exists already')
+        self.storage = storage
+        self.counts: dict[str, int] = {}
+        self._types: dict[str, str] = {}
+        self._conns: dict[str, Any] = {}
+        self._writer = Writer(self.path, version=BAG_VERSION, storage_plugin=STORAGES[storage])
+        self._writer.open()
+        self._open = True
+
+    def __enter__(self) -> BagWriter:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
+
+    def add_topic(self, topic: str, msgtype: str, offered_qos: Sequence[Any] = ()) -> None:
+        """Declare ``topic`` with ``msgtype``; a second call must name the same type."""
+        known = self._types.get(topic)
+        if known is not None:
+            if known != msgtype:
+                raise ValueError(f'topic {topic}: type {msgtype} but already written as {known}')
+            return
+        store = typestore()
+        if msgtype not in store.fielddefs:
+            raise KeyError(f'topic {topic}: message type {msgtype} is not in the type store')
+        try:
+            conn = self._writer.add_connection(topic, msgtype, typestore=store,
+                                               offered_qos_profiles=list(offered_qos))
+        except WriterError as exc:
+            raise ValueError(f'topic {topic}: {exc}') from exc
+        self._types[topic] = msgtype
+        self._conns[topic] = conn
+        self.counts[topic] = 0
+
+    def write_raw(self, topic: str, msgtype: str, stamp_ns: int, data: bytes | memoryview) -> None:
+        """Write one already serialised (CDR) message received at ``stamp_ns``."""
+        if topic not in self._conns:
+            self.add_topic(topic, msgtype)
+        self._writer.write(self._conns[topic], int(stamp_ns), data)
+        self.counts[topic] += 1
+
+    def write(self, topic: str, msgtype: str, stamp_ns: int, msg: object) -> None:
+        """Serialise a rosbags message object and write it."""
+        self.write_raw(topic, msgtype, stamp_ns, typestore().serialize_cdr(msg, msgtype))
+
+    def close(self) -> None:
+        """Finish the bag (metadata and index); safe to call twice."""
+        if self._open:
+            self._open = False
+            self._writer.close()
+
+
+def split_stamp(stamp_ns: int) -> tuple[int, int]:
+    """(sec, nanosec) of a time in integer nanoseconds."""
+    sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
+    return sec, nsec
+
+
+def stamp_ns(header: Any) -> int:
+    """Integer nanoseconds of a message header's stamp (rosbags or rclpy object)."""
+    return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
+
+
+def header(stamp: int, frame_id: str) -> Any:
+    """std_msgs/Header for a stamp in nanoseconds."""
+    t = typestore().types
+    sec, nsec = split_stamp(stamp)
+    return t['std_msgs/msg/Header'](stamp=t['builtin_interfaces/msg/Time'](sec=sec, nanosec=nsec),
+                                    frame_id=frame_id)
+
+
+def _vec3(v: Sequence[float] | np.ndarray | None) -> Any:
+    x, y, z = (0.0, 0.0, 0.0) if v is None else (float(c) for c in v)
+    return typestore().types['geometry_msgs/msg/Vector3'](x=x, y=y, z=z)
+
+
+def _cov(c: Sequence[float] | np.ndarray | None, default: np.ndarray) -> np.ndarray:
+    arr = default if c is None else np.asarray(c, dtype=np.float64).reshape(9)
+    return np.array(arr, dtype=np.float64)
+
+
+def imu_msg(stamp: int, frame_id: str, accel: Sequence[float] | np.ndarray | None,
+            gyro: Sequence[float] | np.ndarray | None,
+            orientation: Sequence[float] | np.ndarray | None = None,
+            accel_cov: Sequence[float] | None = None, gyro_cov: Sequence[float] | None = None,
+            orientation_cov: Sequence[float] | None = None) -> Any:
+    """sensor_msgs/Imu (REP 145): m/s^2, rad/s, quaternion (x, y, z, w) sensor -> ENU.
+
+    A missing orientation or gyro gets covariance[0] = -1 ("not provided").
+    """
+    t = typestore().types
+    if orientation is None:
+        quat = t['geometry_msgs/msg/Quaternion'](x=0.0, y=0.0, z=0.0, w=1.0)
+        o_cov = _UNKNOWN_COV
+    else:
+        qx, qy, qz, qw = (float(c) for c in orientation)
+        quat = t['geometry_msgs/msg/Quaternion'](x=qx, y=qy, z=qz, w=qw)
+        o_cov = _cov(orientation_cov, _ZERO_COV)
+    return t[IMU](
+        header=header(stamp, frame_id),
+        orientation=quat,
+        orientation_covariance=np.array(o_cov, dtype=np.float64),
+        angular_velocity=_vec3(gyro),
+        angular_velocity_covariance=_cov(gyro_cov, _UNKNOWN_COV if gyro is None else _ZERO_COV),
+        linear_acceleration=_vec3(accel),
+        linear_acceleration_covariance=_cov(accel_cov, _UNKNOWN_COV if accel is None else _ZERO_COV),
+    )
+
+
+def mag_msg(stamp: int, frame_id: str, field: Sequence[float] | np.ndarray,
+            cov: Sequence[float] | None = None) -> Any:
+    """sensor_msgs/MagneticField in tesla."""
+    return typestore().types[MAG](header=header(stamp, frame_id), magnetic_field=_vec3(field),
+                                  magnetic_field_covariance=_cov(cov, _ZERO_COV))
+
+
+def joint_state_msg(stamp: int, names: Sequence[str], positions: Sequence[float] | np.ndarray,
+                    frame_id: str = '') -> Any:
+    """sensor_msgs/JointState with positions only (rad)."""
+    pos = np.asarray(positions, dtype=np.float64).reshape(-1)
+    if len(pos) != len(names):
+        raise ValueError(f'joint state: {len(names)} names but {len(pos)} positions')
+    empty = np.zeros(0, dtype=np.float64)
+    return typestore().types[JOINT_STATE](header=header(stamp, frame_id), name=list(names),
+                                          position=pos, velocity=empty, effort=empty)
+
+
+def vector3_stamped_msg(stamp: int, frame_id: str, v: Sequence[float] | np.ndarray) -> Any:
+    """geometry_msgs/Vector3Stamped (the rpy topic: x pitch, y yaw, z roll)."""
+    return typestore().types[VECTOR3_STAMPED](header=header(stamp, frame_id), vector=_vec3(v))
+
+
+def clock_msg(stamp: int) -> Any:
+    """rosgraph_msgs/Clock."""
+    sec, nsec = split_stamp(stamp)
+    t = typestore().types
+    return t[CLOCK](clock=t['builtin_interfaces/msg/Time'](sec=sec, nanosec=nsec))

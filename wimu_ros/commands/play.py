@@ -1,0 +1,58 @@
+"""`wimu play IN`: publish a bag with its original timing."""
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+
+
+def register(subparsers: argparse._SubParsersAction, name: str, help_text: str
+             ) -> argparse.ArgumentParser:
+    p = subparsers.add_parser(
+        name, help=help_text, description=(
+            'Publish the messages of a bag (rosbag2 directory or ROS 1 .bag file) with their '
+            'recorded timing. Ctrl-C or SIGTERM stops.'))
+    p.add_argument('bag', metavar='IN', help='input bag')
+    p.add_argument('--rate', type=float, default=1.0, help='speed factor (default 1.0)')
+    p.add_argument('--loop', action='store_true', help='start again at the end')
+    p.add_argument('--start-offset', type=float, default=0.0, metavar='S',
+                   help='skip the first S seconds of the bag')
+    p.add_argument('--topics', nargs='+', metavar='PATTERN', default=None,
+                   help='play only these topics (names or fnmatch patterns)')
+    p.add_argument('--clock', action='store_true',
+                   help='publish the bag time on /clock (for use_sim_time)')
+    p.add_argument('--wait-for-subscribers', type=float, default=0.0, metavar='S',
+                   help='wait up to S seconds for every topic to have a subscriber')
+    p.add_argument('--quiet', action='store_true', help='no log lines on stderr')
+    p.set_defaults(func=run)
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    from wimu_ros.bag.player import play
+
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: object) -> None:
+        stop.set()
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def log(text: str) -> None:
+        if not args.quiet:
+            print(text, file=sys.stderr, flush=True)
+    try:
+        counts = play(args.bag, args.topics, args.rate, args.loop, args.start_offset,
+                      args.clock, args.wait_for_subscribers, stop, log)
+    except (FileNotFoundError, ValueError) as exc:
+        print(f'wimu play: {exc}', file=sys.stderr)
+        return 1
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    width = max([len(t) for t in counts] + [5])
+    for topic in sorted(counts):
+        print(f'{topic:<{width}}  {counts[topic]}')
+    print(f'{"total":<{width}}  {sum(counts.values())}')
+    return 0

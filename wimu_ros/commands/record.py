@@ -1,0 +1,59 @@
+"""`wimu record OUT`: record wimu and arm topics (or the given ones) to a rosbag2 bag."""
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+
+from wimu_ros.bag.recorder import DEFAULT_PATTERNS
+
+
+def register(subparsers: argparse._SubParsersAction, name: str, help_text: str
+             ) -> argparse.ArgumentParser:
+    p = subparsers.add_parser(
+        name, help=help_text, description=(
+            'Record topics to a rosbag2 bag from raw subscriptions (nothing is re-serialised). '
+            'Topics are looked for again every second, so late publishers are recorded too. '
+            'Ctrl-C or SIGTERM closes the bag cleanly and prints the counts per topic.'))
+    p.add_argument('out', metavar='OUT', help='output bag directory (must not exist)')
+    p.add_argument('--topics', nargs='+', metavar='PATTERN', default=None,
+                   help='topic names or fnmatch patterns (default: %s)'
+                   % ' '.join(DEFAULT_PATTERNS))
+    p.add_argument('--storage', choices=('sqlite3', 'mcap'), default='sqlite3',
+                   help='bag storage format (default sqlite3)')
+    p.add_argument('--duration', type=float, default=None, metavar='S',
+                   help='stop after S seconds (default: until Ctrl-C / SIGTERM)')
+    p.add_argument('--quiet', action='store_true', help='do not log topics as they appear')
+    p.set_defaults(func=run)
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    from wimu_ros.bag.recorder import record
+
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: object) -> None:
+        stop.set()
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def log(text: str) -> None:
+        if not args.quiet:
+            print(text, file=sys.stderr, flush=True)
+    try:
+        counts = record(args.out, args.topics or DEFAULT_PATTERNS, args.storage, stop=stop,
+                        duration=args.duration, log=log,
+                        on_ready=lambda: log(f'recording to {args.out}'))
+    except (FileExistsError, ValueError) as exc:
+        print(f'wimu record: {exc}', file=sys.stderr)
+        return 1
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    width = max([len(t) for t in counts] + [5])
+    for topic in sorted(counts):
+        print(f'{topic:<{width}}  {counts[topic]}')
+    print(f'{"total":<{width}}  {sum(counts.values())}')
+    return 0
