@@ -1,0 +1,57 @@
+# wimu_ros parameters, with the WIMU paper's Table I defaults.
+# Use: ros2 run wimu_ros <node> --ros-args --params-file config/wimu.yaml
+# `/**` applies to every node; node sections override it.
+/**:
+  ros__parameters:
+    # sensors: 'NODE_ID:NAME'. NODE_ID is the TinyOS AM source address;
+    # NAME makes the topics /wimu/NAME/... and the frame_id.
+    sensors: ["1:upper_arm", "2:forearm"]
+    # Rs = Rt: sample and transmission rate of every sensor (Hz)
+    rate_hz: 20.0
+    # orientation method: paper | ecompass | fused (fused needs a gyro)
+    method: ecompass
+
+wimu_driver:
+  ros__parameters:
+    # where the bytes come from: serial | sf | sim
+    source: serial
+    port: /dev/ttyUSB0
+    baud: 115200
+    sf_host: 127.0.0.1
+    sf_port: 9002
+    # payload layout file (config/layouts/*.yaml); empty = the default WIMU packet
+    layout: ""
+    # folder of calibration files sensor_<id>.yaml; empty or missing file = Shimmer2r defaults
+    calibration_dir: ""
+    # accelerometer range of the Shimmer2r defaults: 1.5g | 6g
+    accel_range: 1.5g
+    # WARN on /diagnostics when a sensor's RSSI falls below this (dBm)
+    rssi_warn_dbm: -85
+    # STALE on /diagnostics after this many seconds without a packet
+    stale_timeout: 2.0
+    # stamps: receive (host time at arrival) | packet (from packet number and rate)
+    stamp_source: receive
+    # a node id not in `sensors`: publish (as sensor_<id>) | drop
+    unknown_sensors: publish
+    # M = 2: sensors in the network (paper Table I); a warning if fewer are heard
+    expected_sensors: 2
+    # write the raw packets to this bag as well (empty = off)
+    raw_bag: ""
+
+wimu_orientation:
+  ros__parameters:
+    # N: samples averaged by the paper and ecompass methods
+    history_size: 5
+    # Theta: magnetic inclination used by the paper's yaw equation (deg)
+    magnetic_inclination_deg: 41.0
+    # read these namespaces instead of /wimu/<name> (any REP 145 IMU), e.g. ["/imu"]
+    prefixes: [""]
+
+wimu_joint_angles:
+  ros__parameters:
+    side: right
+    shoulder_sensor: upper_arm
+    elbow_sensor: forearm
+    # auto (paper for method paper, else exact) | paper | exact | isb
+    definition: auto
+    namespace: /wimu

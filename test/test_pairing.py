@@ -1,0 +1,52 @@
+"""IMU/magnetometer pairing and the dt rule (core/pairing.py)."""
+from wimu_ros.core.pairing import DtRule, Pairer
+
+
+def stamps(pairs):
+    return [(p.stamp, p.imu, p.mag) for p in pairs]
+
+
+def test_pairs_by_exact_stamp_in_either_order():
+    pr = Pairer()
+    out = []
+    out += pr.add_mag(1, 'm1')
+    out += pr.add_imu(1, 'i1')
+    out += pr.add_imu(2, 'i2')      # mag for 2 comes later
+    out += pr.add_mag(2, 'm2')
+    out += pr.add_mag(3, 'm3')      # mag first again
+    out += pr.add_imu(3, 'i3')
+    assert stamps(out) == [(1, 'i1', 'm1'), (2, 'i2', 'm2'), (3, 'i3', 'm3')]
+    assert pr.unmatched == 0
+
+
+def test_lost_mag_sample_uses_the_newest_earlier_one():
+    pr = Pairer()
+    out = pr.add_mag(1, 'm1') + pr.add_imu(1, 'i1')
+    out += pr.add_imu(2, 'i2')      # its mag is lost
+    out += pr.add_imu(3, 'i3')
+    out += pr.add_mag(3, 'm3')      # newer mag shows 2's was lost
+    assert stamps(out) == [(1, 'i1', 'm1'), (2, 'i2', 'm1'), (3, 'i3', 'm3')]
+    assert pr.unmatched == 1
+
+
+def test_imu_without_magnetometer_passes_straight_through():
+    pr = Pairer()
+    assert stamps(pr.add_imu(5, 'a') + pr.add_imu(6, 'b')) == [(5, 'a', None), (6, 'b', None)]
+
+
+def test_waiting_is_bounded():
+    pr = Pairer(max_wait=2)
+    out = pr.add_mag(0, 'm0')
+    for s in range(1, 6):
+        out += pr.add_imu(s, f'i{s}')
+    # at most two wait; the others went out with the last mag seen
+    assert [p.stamp for p in out] == [1, 2, 3]
+    assert all(p.mag == 'm0' for p in out)
+
+
+def test_dt_rule():
+    dt = DtRule(20.0)
+    assert dt(10.0) == 0.05          # first sample: nominal
+    assert abs(dt(10.04) - 0.04) < 1e-12
+    assert dt(10.04) == 0.05         # no advance: nominal
+    assert abs(dt(10.2) - 0.16) < 1e-12

@@ -1,0 +1,245 @@
+"""`wimu demo`: the whole live pipeline on the simulated arm.
+
+Starts the simulated sensor network (frames written to a pty, truth on
+/reference/joint_states), then driver, orientation and joint_angles as
+separate processes over DDS, exactly as a lab would run them, and shows the
+live joint angles beside the truth. On a terminal the table refreshes in
+place; otherwise one plain line a second. Runs until Ctrl-C or --duration.
+"""
+from __future__ import annotations
+
+import os
+import random
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from collections import deque
+from pathlib import Path
+
+import numpy as np
+
+PAPER_NAMES = ('alpha1', 'alpha2', 'alpha3', 'sigma1', 'sigma2')
+
+
+def register(sub, name, help_text):
+    p = sub.add_parser(name, help=help_text, description=__doc__,
+                       formatter_class=__import__('argparse').RawDescriptionHelpFormatter)
+    p.add_argument('--duration', type=float, default=0.0, help='seconds to run (0 = until Ctrl-C)')
+    p.add_argument('--method', default='ecompass', choices=('paper', 'ecompass', 'fused'))
+    p.add_argument('--protocol', default='cycle',
+                   help='elevation | direction | rotation | flexion | pronation | free | cycle (all in turn)')
+    p.add_argument('--speed', default='slow', choices=('slow', 'fast'))
+    p.add_argument('--rate', type=float, default=20.0, help='sensor rate in Hz (paper: 20)')
+    p.add_argument('--side', default='right', choices=('right', 'left'))
+    p.add_argument('--plain', action='store_true', help='plain lines even on a terminal')
+    p.set_defaults(func=run)
+    return p
+
+
+def demo_env() -> dict:
+    """DDS stays on this machine; a domain of its own unless the user set one."""
+    env = dict(os.environ)
+    env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    env.setdefault('ROS_DOMAIN_ID', str(random.randint(10, 99)))
+    env['PYTHONUNBUFFERED'] = '1'
+    return env
+
+
+def node_cmd(module: str, params: dict) -> list[str]:
+    cmd = [sys.executable, '-m', module, '--ros-args']
+    for k, v in params.items():
+        if isinstance(v, (list, tuple)):
+            v = '[' + ','.join(f"'{x}'" if isinstance(x, str) else str(x) for x in v) + ']'
+        elif isinstance(v, bool):
+            v = 'true' if v else 'false'
+        cmd += ['-p', f'{k}:={v}']
+    return cmd
+
+
+class Pipeline:
+    """The four processes of the demo (and of the end-to-end tests)."""
+
+    def __init__(self, env: dict, workdir: Path, method='ecompass', protocol='cycle', speed='slow',
+                 rate=20.0, side='right', duration=0.0, seed=1, extra_driver=None, log_dir=None):
+        self.env, self.workdir = env, workdir
+        self.port_file = workdir / 'port'
+        self.log_dir = Path(log_dir or workdir)
+        self.specs = {
+            'simulator': ('wimu_ros.nodes.simulator', dict(
+                protocol=protocol, speed=speed, rate_hz=float(rate), side=side, seed=seed,
+                duration=float(duration), gyro=(method == 'fused'), port_file=str(self.port_file))),
+            'driver': ('wimu_ros.nodes.driver', dict(
+                source='serial', rate_hz=float(rate), **(extra_driver or {}))),
+            'orientation': ('wimu_ros.nodes.orientation', dict(method=method, rate_hz=float(rate))),
+            'joint_angles': ('wimu_ros.nodes.joint_angles', dict(method=method, side=side)),
+        }
+        self.procs: dict[str, subprocess.Popen] = {}
+
+    def _start(self, name: str, extra: dict | None = None) -> None:
+        module, params = self.specs[name]
+        log = open(self.log_dir / f'{name}.log', 'w')
+        self.procs[name] = subprocess.Popen(node_cmd(module, {**params, **(extra or {})}), env=self.env,
+                                            stdout=log, stderr=subprocess.STDOUT,
+                                            start_new_session=True)
+
+    def start(self, timeout: float = 30.0) -> str:
+        self._start('simulator')
+        deadline = time.monotonic() + timeout
+        while not (self.port_file.exists() and self.port_file.read_text().strip()):
+            if self.procs['simulator'].poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError('simulator did not start:\n' + self.log('simulator'))
+            time.sleep(0.05)
+        port = self.port_file.read_text().strip()
+        self._start('driver', {'port': port})
+        self._start('orientation')
+        self._start('joint_angles')
+        return port
+
+    def log(self, name: str) -> str:
+        path = self.log_dir / f'{name}.log'
+        return path.read_text() if path.exists() else ''
+
+    def dead(self) -> list[str]:
+        return [n for n, p in self.procs.items() if p.poll() is not None]
+
+    def stop(self) -> dict[str, int]:
+        for p in self.procs.values():
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGINT)
+        codes = {}
+        for n, p in self.procs.items():
+            try:
+                codes[n] = p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+                codes[n] = p.wait()
+        return codes
+
+
+class Monitor:
+    """Subscribes to /arm/joint_states and /reference/joint_states.
+
+    Keeps the recent truth to interpolate it at each estimate's stamp, and
+    running error sums per DoF.
+    """
+
+    def __init__(self, node):
+        from sensor_msgs.msg import JointState
+        self.truth = deque(maxlen=4000)
+        self.est = deque(maxlen=100000)
+        self.errors = []
+        node.create_subscription(JointState, '/reference/joint_states', self._on_ref, 100)
+        node.create_subscription(JointState, '/arm/joint_states', self._on_est, 100)
+        self.names = None
+
+    @staticmethod
+    def _t(msg) -> float:
+        return msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+
+    def _on_ref(self, msg) -> None:
+        self.truth.append((self._t(msg), np.array(msg.position[:5])))
+
+    def _on_est(self, msg) -> None:
+        self.names = list(msg.name)
+        t, est = self._t(msg), np.array(msg.position[:5])
+        self.est.append((t, est))
+        ref = self.truth_at(t)
+        if ref is not None:
+            err = np.degrees(np.angle(np.exp(1j * (est - ref))))
+            self.errors.append(err)
+
+    def truth_at(self, t: float):
+        if len(self.truth) < 2 or not (self.truth[0][0] <= t <= self.truth[-1][0]):
+            return None
+        ts = np.array([x[0] for x in self.truth])
+        vals = np.array([x[1] for x in self.truth])
+        return np.array([np.interp(t, ts, np.unwrap(vals[:, k])) for k in range(5)])
+
+    def rmse(self, last: int | None = None) -> np.ndarray:
+        e = np.array(self.errors[-last:] if last else self.errors)
+        return np.sqrt(np.mean(e ** 2, axis=0)) if len(e) else np.full(5, np.nan)
+
+
+def render(mon: Monitor, elapsed: float, method: str) -> list[str]:
+    lines = [f'wimu demo: simulated arm, method {method}, {elapsed:5.1f} s, '
+             f'{len(mon.est)} joint states   (Ctrl-C to stop)',
+             f'{"joint":28s} {"paper":>6s} {"truth":>8s} {"wimu":>8s} {"error":>7s} {"rmse":>6s}']
+    if not mon.est:
+        return lines + ['waiting for /arm/joint_states ...']
+    t, est = mon.est[-1]
+    ref = mon.truth_at(t)
+    rmse = mon.rmse()
+    for k in range(5):
+        name = mon.names[k] if mon.names else PAPER_NAMES[k]
+        tr = f'{np.degrees(ref[k]):8.1f}' if ref is not None else '     n/a'
+        er = f'{np.degrees(np.angle(np.exp(1j * (est[k] - ref[k])))):7.2f}' if ref is not None else '    n/a'
+        lines.append(f'{name:28s} {PAPER_NAMES[k]:>6s} {tr} {np.degrees(est[k]):8.1f} {er} {rmse[k]:6.2f}')
+    lines.append('angles in degrees; error = wimu - truth; rmse since start')
+    return lines
+
+
+def run(args) -> int:
+    env = demo_env()
+    os.environ.update({k: env[k] for k in ('ROS_AUTOMATIC_DISCOVERY_RANGE', 'ROS_DOMAIN_ID')})
+    import rclpy
+
+    tty = sys.stdout.isatty() and not args.plain
+    with tempfile.TemporaryDirectory(prefix='wimu-demo-') as tmp:
+        pipe = Pipeline(env, Path(tmp), method=args.method, protocol=args.protocol,
+                        speed=args.speed, rate=args.rate, side=args.side)
+        print(f'starting simulator, driver, orientation, joint_angles '
+              f'(ROS_DOMAIN_ID={env["ROS_DOMAIN_ID"]}, discovery {env["ROS_AUTOMATIC_DISCOVERY_RANGE"]})',
+              flush=True)
+        from rclpy.signals import SignalHandlerOptions
+        rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+        node = rclpy.create_node('wimu_demo_monitor')
+        mon = Monitor(node)
+        stop = {'now': False}
+        signal.signal(signal.SIGTERM, lambda *_: stop.update(now=True))
+        code = 0
+        try:
+            port = pipe.start()
+            print(f'simulated base station on {port}', flush=True)
+            t0 = time.monotonic()
+            next_draw = 0.0
+            drawn = 0
+            while not stop['now']:
+                rclpy.spin_once(node, timeout_sec=0.05)
+                now = time.monotonic() - t0
+                if args.duration and now >= args.duration:
+                    break
+                dead = pipe.dead()
+                if dead:
+                    print(f'process ended: {", ".join(dead)}\n' + pipe.log(dead[0])[-2000:], flush=True)
+                    code = 1
+                    break
+                if now >= next_draw:
+                    lines = render(mon, now, args.method)
+                    if tty:
+                        sys.stdout.write((f'\x1b[{drawn}F' if drawn else '') + ''.join(
+                            f'\x1b[2K{line}\n' for line in lines))
+                        drawn = len(lines)
+                    elif mon.est:
+                        t, est = mon.est[-1]
+                        rm = mon.rmse()
+                        sys.stdout.write(f'{now:6.1f}s ' + ' '.join(
+                            f'{PAPER_NAMES[k]}={np.degrees(est[k]):7.1f}' for k in range(5)) +
+                            '  rmse_deg=' + ','.join(f'{x:.2f}' for x in rm) + '\n')
+                    sys.stdout.flush()
+                    next_draw += 1.0 if not tty else 0.25
+        except KeyboardInterrupt:
+            pass
+        finally:
+            pipe.stop()
+            node.destroy_node()
+            if rclpy.ok():
+                rclpy.shutdown()
+        rm = mon.rmse()
+        print(f'{len(mon.est)} joint states; RMSE (deg) ' +
+              ', '.join(f'{PAPER_NAMES[k]} {rm[k]:.2f}' for k in range(5)), flush=True)
+        if not mon.est and code == 0:
+            print('no joint states arrived', file=sys.stderr)
+            code = 1
+        return code

@@ -1,0 +1,97 @@
+"""Pair a sensor's IMU and magnetometer samples, and the dt rule (no rclpy).
+
+The driver publishes ``imu/data_raw`` and ``imu/mag`` of one sample with the
+same stamp, but DDS does not order two topics against each other. ``Pairer``
+matches them by exact stamp so the live node and the offline processor see
+the same pairs in the same order. IMUs from elsewhere may send magnetometer
+samples at other instants or not at all; then each IMU sample takes the
+newest magnetometer sample not after it (or None when there is none).
+"""
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass
+from typing import Any, Optional
+
+
+@dataclass
+class Pair:
+    stamp: float
+    imu: Any
+    mag: Optional[Any]
+
+
+class Pairer:
+    """Match IMU and mag samples by stamp; emits pairs in IMU stamp order.
+
+    ``max_wait`` IMU samples may wait for their magnetometer sample; after
+    that (or once a newer mag sample shows theirs was lost) they go out with
+    the newest earlier mag sample.
+    """
+
+    def __init__(self, max_wait: int = 4, mag_memory: int = 16):
+        self.max_wait = max_wait
+        self.mag_memory = mag_memory
+        self._imu: OrderedDict[float, Any] = OrderedDict()
+        self._mag: OrderedDict[float, Any] = OrderedDict()
+        self._seen_mag = False
+        self.unmatched = 0  # IMU samples sent without their own mag sample
+
+    def add_imu(self, stamp: float, imu: Any) -> list[Pair]:
+        if not self._seen_mag:
+            return [Pair(stamp, imu, None)]
+        if stamp in self._mag:
+            return self._flush_before(stamp) + [Pair(stamp, imu, self._mag[stamp])]
+        self._imu[stamp] = imu
+        out = []
+        if self._newest_mag() is not None and self._newest_mag() > stamp:
+            out = self._flush_before(float('inf'))
+        while len(self._imu) > self.max_wait:
+            out.append(self._emit_oldest())
+        return out
+
+    def add_mag(self, stamp: float, mag: Any) -> list[Pair]:
+        self._seen_mag = True
+        self._mag[stamp] = mag
+        while len(self._mag) > self.mag_memory:
+            self._mag.popitem(last=False)
+        out = self._flush_before(stamp)
+        if stamp in self._imu:
+            out.append(Pair(stamp, self._imu.pop(stamp), mag))
+        return out
+
+    def _newest_mag(self) -> Optional[float]:
+        return next(reversed(self._mag)) if self._mag else None
+
+    def _flush_before(self, stamp: float) -> list[Pair]:
+        out = []
+        while self._imu and next(iter(self._imu)) < stamp:
+            out.append(self._emit_oldest())
+        return out
+
+    def _emit_oldest(self) -> Pair:
+        stamp, imu = self._imu.popitem(last=False)
+        mag = self._mag.get(stamp)
+        if mag is None:
+            self.unmatched += 1
+            earlier = [s for s in self._mag if s <= stamp]
+            mag = self._mag[earlier[-1]] if earlier else None
+        return Pair(stamp, imu, mag)
+
+
+class DtRule:
+    """dt between a sensor's consecutive samples: the stamp difference.
+
+    The first sample, and any sample whose stamp does not advance, uses
+    1/rate_hz. The offline processor applies the same rule.
+    """
+
+    def __init__(self, rate_hz: float):
+        self.nominal = 1.0 / float(rate_hz)
+        self._last: Optional[float] = None
+
+    def __call__(self, stamp: float) -> float:
+        last, self._last = self._last, stamp
+        if last is None or stamp <= last:
+            return self.nominal
+        return stamp - last

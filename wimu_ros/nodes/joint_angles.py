@@ -1,0 +1,105 @@
+"""joint_angles node: two sensors' orientations -> /arm/joint_states.
+
+Publishes sensor_msgs/JointState with the five joint angles (rad) on every
+update of either sensor once both have been heard. ``definition``:
+- ``paper``: the paper's definitions from the sensors' rpy topics
+  (alpha = pitch, yaw, roll of the upper arm; sigma1 = angle between the
+  two (pitch, yaw) directions; sigma2 = roll2 - roll1);
+- ``exact``: the same angles computed exactly from the two orientations;
+- ``isb``: ISB-style shoulder and elbow angles from the two orientations;
+- ``auto`` (default): ``paper`` when ``method`` is paper, else ``exact``.
+The maths is wimu_ros.core.arm; this node only subscribes and publishes.
+"""
+from __future__ import annotations
+
+import numpy as np
+from geometry_msgs.msg import Vector3Stamped
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from scipy.spatial.transform import Rotation
+from sensor_msgs.msg import Imu, JointState
+
+from wimu_ros.core import arm
+from wimu_ros.core import orientation as core_orientation
+from wimu_ros.nodes.params import Param, declare_all
+
+QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+DEFINITIONS = ('auto', 'paper', 'exact', 'isb')
+
+PARAMS = [
+    Param('side', 'right', 'which arm: joint names start with it', choices=('right', 'left')),
+    Param('shoulder_sensor', 'upper_arm', 'sensor on the lower upper arm',
+          check=lambda v: bool(v) and str(v).replace('_', '').isalnum(), allowed='a sensor name'),
+    Param('elbow_sensor', 'forearm', 'sensor on the lower forearm',
+          check=lambda v: bool(v) and str(v).replace('_', '').isalnum(), allowed='a sensor name'),
+    Param('method', 'ecompass', 'orientation method of the orientation node',
+          choices=core_orientation.METHODS),
+    Param('definition', 'auto', 'joint angle definitions', choices=DEFINITIONS),
+    Param('namespace', '/wimu', 'where the sensors publish (<namespace>/<sensor>/...)',
+          check=lambda v: str(v).startswith('/'), allowed="a namespace starting with '/'"),
+]
+
+
+def resolve_definition(definition: str, method: str) -> str:
+    if definition == 'auto':
+        return 'paper' if method == 'paper' else 'exact'
+    return definition
+
+
+class JointAnglesNode(Node):
+    def __init__(self, **kwargs):
+        super().__init__('wimu_joint_angles', **kwargs)
+        cfg = declare_all(self, PARAMS)
+        self.definition = resolve_definition(cfg['definition'], cfg['method'])
+        self.names = arm.joint_names(cfg['side'])
+        self.latest = {'upper': None, 'forearm': None}
+        self.pub = self.create_publisher(JointState, '/arm/joint_states', QOS)
+        ns = cfg['namespace'].rstrip('/')
+        for role, sensor in (('upper', cfg['shoulder_sensor']), ('forearm', cfg['elbow_sensor'])):
+            if self.definition == 'paper':
+                self.create_subscription(Vector3Stamped, f'{ns}/{sensor}/rpy',
+                                         lambda m, r=role: self.on_rpy(r, m), QOS)
+            else:
+                self.create_subscription(Imu, f'{ns}/{sensor}/imu/data',
+                                         lambda m, r=role: self.on_imu(r, m), QOS)
+        self.count = 0
+        self.get_logger().info(f'{self.definition} joint angles from {ns}/{cfg["shoulder_sensor"]} '
+                               f'and {ns}/{cfg["elbow_sensor"]}')
+
+    def on_rpy(self, role: str, msg: Vector3Stamped) -> None:
+        self.latest[role] = np.array([msg.vector.x, msg.vector.y, msg.vector.z])
+        self.update(msg.header)
+
+    def on_imu(self, role: str, msg: Imu) -> None:
+        if msg.orientation_covariance[0] == -1.0:
+            return  # no orientation in this sample
+        o = msg.orientation
+        self.latest[role] = Rotation.from_quat([o.x, o.y, o.z, o.w]).as_matrix()
+        self.update(msg.header)
+
+    def update(self, header) -> None:
+        up, fo = self.latest['upper'], self.latest['forearm']
+        if up is None or fo is None:
+            return
+        if self.definition == 'paper':
+            angles = arm.paper_joint_angles(up, fo)
+        elif self.definition == 'isb':
+            angles = arm.isb_joint_angles(up, fo)
+        else:
+            angles = arm.joint_angles(up, fo)
+        msg = JointState()
+        msg.header.stamp = header.stamp
+        msg.header.frame_id = ''
+        msg.name = self.names
+        msg.position = [float(a) for a in np.asarray(angles).reshape(5)]
+        self.pub.publish(msg)
+        self.count += 1
+
+
+def main(args=None) -> int:
+    from wimu_ros.nodes.params import run_node
+    return run_node(JointAnglesNode, args)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

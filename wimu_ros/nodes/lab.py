@@ -1,0 +1,50 @@
+"""lab: driver + orientation + joint_angles in one process, no launch files.
+
+Takes the same parameters as the three nodes (``--ros-args -p ...`` applies to
+all three; a params file addresses each by its node name: wimu_driver,
+wimu_orientation, wimu_joint_angles). Messages between them still go through
+DDS topics, so other programs see the same graph as with separate processes.
+"""
+from __future__ import annotations
+
+import sys
+
+import rclpy
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+
+from wimu_ros.nodes.params import ParameterValueError, init_rclpy
+
+
+def main(args=None) -> int:
+    from wimu_ros.nodes.driver import DriverNode
+    from wimu_ros.nodes.joint_angles import JointAnglesNode
+    from wimu_ros.nodes.orientation import OrientationNode
+
+    init_rclpy(args)
+    nodes = []
+    executor = MultiThreadedExecutor(num_threads=3)
+    try:
+        for cls in (DriverNode, OrientationNode, JointAnglesNode):
+            nodes.append(cls())
+            executor.add_node(nodes[-1])
+        executor.spin()
+    except ParameterValueError as exc:
+        print(f'[FATAL] {exc}', file=sys.stderr, flush=True)
+        return 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        for node in reversed(nodes):
+            close = getattr(node, 'close', None)
+            if close:
+                close()
+        executor.shutdown()
+        for node in nodes:
+            node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,125 @@
+"""orientation node: raw IMU + magnetometer -> orientation per sensor.
+
+Subscribes ``<prefix>/imu/data_raw`` (sensor_msgs/Imu) and ``<prefix>/imu/mag``
+(sensor_msgs/MagneticField) for every sensor; publishes ``<prefix>/imu/data``
+(Imu with the sensor->ENU orientation) and ``<prefix>/rpy``
+(Vector3Stamped: x = pitch, y = yaw, z = roll, the paper's angles).
+Prefixes are ``/wimu/<name>`` for each entry of ``sensors``, or the REP 145
+namespaces given in ``prefixes`` (any IMU, e.g. ``/imu`` of another device).
+The maths is wimu_ros.core.orientation; this node only pairs and publishes.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from geometry_msgs.msg import Vector3Stamped
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import Imu, MagneticField
+
+from wimu_ros.core import orientation as core_orientation
+from wimu_ros.core.pairing import DtRule, Pairer
+from wimu_ros.nodes.params import Param, ParameterValueError, declare_all, positive, sensor_names
+
+QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+# orientation uncertainty we report (rad^2 on the diagonal); the ecompass and
+# fused methods are within a few degrees on slow motion (see README table)
+ORIENTATION_VAR = math.radians(2.0) ** 2
+
+PARAMS = [
+    Param('sensors', ['1:upper_arm', '2:forearm'], "sensors as 'NODE_ID:NAME' (or NAME)"),
+    Param('prefixes', [''], 'topic namespaces to read instead of /wimu/<name> (REP 145 IMUs)'),
+    Param('method', 'ecompass', 'orientation method', choices=core_orientation.METHODS),
+    Param('history_size', 5, 'N: samples averaged (paper Table I)', check=lambda v: int(v) >= 1 and int(v) == v,
+          allowed='an integer >= 1'),
+    Param('magnetic_inclination_deg', 41.0, 'Theta: magnetic inclination in degrees',
+          check=lambda v: -90.0 <= float(v) <= 90.0, allowed='-90.0 .. 90.0'),
+    Param('rate_hz', 20.0, 'nominal sample rate (dt of the first sample)', check=positive,
+          allowed='> 0'),
+]
+
+
+def stamp_ns(header) -> int:
+    return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
+
+
+def vec3(v) -> np.ndarray:
+    return np.array([v.x, v.y, v.z], dtype=float)
+
+
+class SensorTrack:
+    """Per-sensor state: pairing, dt rule, method instance, publishers."""
+
+    def __init__(self, node: Node, prefix: str, cfg: dict):
+        self.prefix = prefix
+        self.pairer = Pairer()
+        self.dt = DtRule(cfg['rate_hz'])
+        self.method = core_orientation.make_method(
+            cfg['method'], history_size=int(cfg['history_size']),
+            magnetic_inclination_deg=float(cfg['magnetic_inclination_deg']))
+        self.pub_imu = node.create_publisher(Imu, f'{prefix}/imu/data', QOS)
+        self.pub_rpy = node.create_publisher(Vector3Stamped, f'{prefix}/rpy', QOS)
+        node.create_subscription(Imu, f'{prefix}/imu/data_raw', self.on_imu, QOS)
+        node.create_subscription(MagneticField, f'{prefix}/imu/mag', self.on_mag, QOS)
+        self.count = 0
+
+    def on_imu(self, msg: Imu) -> None:
+        for pair in self.pairer.add_imu(stamp_ns(msg.header), msg):
+            self.process(pair)
+
+    def on_mag(self, msg: MagneticField) -> None:
+        for pair in self.pairer.add_mag(stamp_ns(msg.header), msg):
+            self.process(pair)
+
+    def process(self, pair) -> None:
+        imu: Imu = pair.imu
+        accel = vec3(imu.linear_acceleration)
+        gyro = None if imu.angular_velocity_covariance[0] == -1.0 else vec3(imu.angular_velocity)
+        mag = None if pair.mag is None else vec3(pair.mag.magnetic_field)
+        dt = self.dt(pair.stamp * 1e-9)
+        res = self.method.update(accel, mag, gyro, dt)
+        out = Imu()
+        out.header = imu.header
+        q = res.quat
+        out.orientation.x, out.orientation.y, out.orientation.z, out.orientation.w = (float(c) for c in q)
+        if res.valid:
+            out.orientation_covariance = [ORIENTATION_VAR, 0.0, 0.0, 0.0, ORIENTATION_VAR, 0.0,
+                                          0.0, 0.0, ORIENTATION_VAR]
+        else:
+            out.orientation_covariance[0] = -1.0
+        out.angular_velocity = imu.angular_velocity
+        out.angular_velocity_covariance = imu.angular_velocity_covariance
+        out.linear_acceleration = imu.linear_acceleration
+        out.linear_acceleration_covariance = imu.linear_acceleration_covariance
+        self.pub_imu.publish(out)
+        rpy = Vector3Stamped()
+        rpy.header = imu.header
+        rpy.vector.x, rpy.vector.y, rpy.vector.z = float(res.pitch), float(res.yaw), float(res.roll)
+        self.pub_rpy.publish(rpy)
+        self.count += 1
+
+
+class OrientationNode(Node):
+    def __init__(self, **kwargs):
+        super().__init__('wimu_orientation', **kwargs)
+        cfg = declare_all(self, PARAMS)
+        prefixes = [p.rstrip('/') for p in cfg['prefixes'] if p]
+        if not prefixes:
+            prefixes = [f'/wimu/{name}' for name in sensor_names(cfg['sensors'])]
+        for p in prefixes:
+            if not p.startswith('/') and p != '':
+                raise ParameterValueError(f"parameter 'prefixes' entry {p!r} must start with '/'")
+        self.tracks = [SensorTrack(self, p, cfg) for p in prefixes]
+        self.get_logger().info(
+            f"method {cfg['method']} (N={cfg['history_size']}, "
+            f"inclination {cfg['magnetic_inclination_deg']} deg) on {', '.join(prefixes)}")
+
+
+def main(args=None) -> int:
+    from wimu_ros.nodes.params import run_node
+    return run_node(OrientationNode, args)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

@@ -1,0 +1,148 @@
+"""Parameter declaration with validation for the wimu_ros nodes.
+
+A bad value is refused at start: the node logs one line naming the parameter,
+the value given and the allowed values, and exits with status 2.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Callable, Optional, Sequence
+
+from rcl_interfaces.msg import ParameterDescriptor
+
+
+class ParameterValueError(ValueError):
+    """A parameter has a value the node cannot use."""
+
+
+@dataclass(frozen=True)
+class Param:
+    """One parameter: default, description, and what values are allowed."""
+
+    name: str
+    default: Any
+    description: str
+    choices: Optional[Sequence[Any]] = None
+    check: Optional[Callable[[Any], bool]] = None
+    allowed: str = ''  # words for the allowed range when `check` is used
+
+    def validate(self, value: Any) -> Any:
+        if self.choices is not None and value not in self.choices:
+            raise ParameterValueError(
+                f"parameter '{self.name}' = {value!r} is not allowed; "
+                f"allowed values: {', '.join(map(str, self.choices))}")
+        if self.check is not None:
+            try:
+                ok = bool(self.check(value))
+            except (TypeError, ValueError):
+                ok = False
+            if not ok:
+                raise ParameterValueError(
+                    f"parameter '{self.name}' = {value!r} is not allowed; allowed: {self.allowed}")
+        return value
+
+
+def positive(v) -> bool:
+    return float(v) > 0
+
+
+def declare_all(node, params: Sequence[Param]) -> dict[str, Any]:
+    """Declare ``params`` on ``node``, read and validate them; return name -> value.
+
+    Raises ParameterValueError (message names the parameter) on a bad value,
+    including a value of the wrong type given on the command line or in a file.
+    """
+    from rclpy.exceptions import InvalidParameterTypeException, ParameterException
+
+    values = {}
+    for p in params:
+        try:
+            node.declare_parameter(p.name, p.default, ParameterDescriptor(description=p.description))
+        except (InvalidParameterTypeException, ParameterException) as exc:
+            raise ParameterValueError(
+                f"parameter '{p.name}' has the wrong type: expected "
+                f"{type(p.default).__name__} like {p.default!r} ({exc})") from None
+        values[p.name] = p.validate(node.get_parameter(p.name).value)
+    return values
+
+
+def parse_sensors(entries: Sequence[str]) -> dict[int, str]:
+    """``['1:upper_arm', '2:forearm']`` -> {1: 'upper_arm', 2: 'forearm'}.
+
+    Raises ParameterValueError naming the bad entry.
+    """
+    out: dict[int, str] = {}
+    for entry in entries:
+        ident, sep, name = str(entry).partition(':')
+        try:
+            node_id = int(ident, 0)
+        except ValueError:
+            node_id = -1
+        if not sep or not name or not (0 <= node_id <= 0xFFFF) or not name.replace('_', '').isalnum():
+            raise ParameterValueError(
+                f"parameter 'sensors' entry {entry!r} is not allowed; expected 'NODE_ID:NAME' "
+                "with a node id 0..65535 and a name of letters, digits and '_' (e.g. '1:upper_arm')")
+        if node_id in out:
+            raise ParameterValueError(f"parameter 'sensors' names node id {node_id} twice")
+        out[node_id] = name
+    if not out:
+        raise ParameterValueError("parameter 'sensors' is empty; give at least one 'NODE_ID:NAME'")
+    return out
+
+
+def sensor_names(entries: Sequence[str]) -> list[str]:
+    """Names from 'sensors' entries, accepting both 'ID:NAME' and plain 'NAME'."""
+    names = []
+    for entry in entries:
+        name = str(entry).partition(':')[2] if ':' in str(entry) else str(entry)
+        if not name or not name.replace('_', '').isalnum():
+            raise ParameterValueError(f"parameter 'sensors' entry {entry!r} is not a valid sensor name")
+        names.append(name)
+    return names
+
+
+def init_rclpy(args=None) -> None:
+    """rclpy.init with Ctrl-C and SIGTERM raising KeyboardInterrupt in the spinning thread.
+
+    The context stays valid until the node has closed its links and bags and
+    logged its summary; only then is rclpy shut down.
+    """
+    import signal
+
+    import rclpy
+    from rclpy.signals import SignalHandlerOptions
+
+    def _interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    signal.signal(signal.SIGINT, _interrupt)
+    signal.signal(signal.SIGTERM, _interrupt)
+
+
+def run_node(factory: Callable[[], Any], args=None) -> int:
+    """Init rclpy, build the node, spin until Ctrl-C or SIGTERM; refuse bad parameters cleanly."""
+    import sys
+
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+
+    init_rclpy(args)
+    node = None
+    try:
+        node = factory()
+        rclpy.spin(node)
+    except ParameterValueError as exc:
+        print(f'[FATAL] {exc}', file=sys.stderr, flush=True)
+        return 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            close = getattr(node, 'close', None)
+            if close:
+                close()
+            node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+    return 0
