@@ -314,6 +314,8 @@ def describe_ellipsoid(result: cal.EllipsoidCalibration) -> str:
 class SimulatedPoseSource:
     """An ideal Shimmer2r (default model plus noise) that takes up whichever pose
     ``pose_of()`` names; after each ``flush`` it first moves for ``settle`` samples.
+    When ``pose_of()`` gives None it tumbles (a random orientation per sample),
+    as for the ellipsoid method.
 
     For demos (``source:=sim``); the magnetic field is ``earth_field`` of the
     given inclination, the sensor turned so the pose holds exactly.
@@ -336,9 +338,12 @@ class SimulatedPoseSource:
     def read(self) -> Optional[RawSample]:
         pose = self.pose_of()
         up = np.array([0.0, 0.0, 1.0])
-        world = up if pose.field == 'accel' else self.B / np.linalg.norm(self.B)
-        rot = Rotation.align_vectors(pose.expected_direction()[None, :], world[None, :])[0]
-        if self._moving > 0:
+        if pose is None:
+            rot = Rotation.random(random_state=self.rng)
+        else:
+            world = up if pose.field == 'accel' else self.B / np.linalg.norm(self.B)
+            rot = Rotation.align_vectors(pose.expected_direction()[None, :], world[None, :])[0]
+        if pose is not None and self._moving > 0:
             self._moving -= 1
             rot = Rotation.random(random_state=self.rng) * rot
         force = rot.apply(up) * G0

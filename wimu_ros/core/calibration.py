@@ -298,13 +298,16 @@ def coverage(directions: np.ndarray, n_bins: int = 26, min_hits: int = 3) -> flo
 
 
 def fit_ellipsoid(x, target: float, *, min_coverage: float = 0.6, n_bins: int = 26,
-                  name: str = 'field') -> FieldFit:
+                  name: str = 'field', reference=None) -> FieldFit:
     """Fit ``|A (x - b)| = target`` to samples x (n, 3) of a constant-magnitude field.
 
     Least squares on the general quadric ``x^T M x + 2 v^T x = 1``; A is the
     symmetric positive square root of the normalised M (it holds the scales and
-    the cross-axis terms; a pure rotation is not observable). Raises
-    ``CalibrationError`` when the samples do not span the sphere well enough.
+    the cross-axis terms; a pure rotation is not observable). Coverage is
+    measured on ``reference`` (field vectors by a nominal calibration, so a
+    degenerate fit cannot make a cluster look spread) or, without it, on the
+    fitted directions. Raises ``CalibrationError`` when the samples do not span
+    the sphere well enough.
     """
     x = np.asarray(x, dtype=float)
     if x.ndim != 2 or x.shape[1] != 3 or len(x) < 20:
@@ -332,7 +335,8 @@ def fit_ellipsoid(x, target: float, *, min_coverage: float = 0.6, n_bins: int = 
     si = fit.apply(x)
     norm = np.linalg.norm(si, axis=1)
     fit.residual = float(np.sqrt(np.mean((norm / target - 1.0) ** 2)))
-    fit.coverage = coverage(si / norm[:, None], n_bins)
+    ref = si if reference is None else np.asarray(reference, dtype=float)
+    fit.coverage = coverage(ref / np.linalg.norm(ref, axis=1, keepdims=True).clip(1e-300), n_bins)
     if fit.coverage < min_coverage:
         hit = round(fit.coverage * n_bins)
         raise CalibrationError(
@@ -372,8 +376,12 @@ def ellipsoid_from_samples(accel, mag, *, domain: str = 'counts', accel_range: s
     """
     accel = np.asarray(accel, dtype=float)
     mag = np.asarray(mag, dtype=float)
-    acc_fit = fit_ellipsoid(accel, G0, min_coverage=min_coverage, name='accel')
-    mag_fit = fit_ellipsoid(mag, field_strength_T, min_coverage=min_coverage, name='mag')
+    nominal = shimmer_default(accel_range)
+    acc_ref = nominal.accel_si(accel) if domain == 'counts' else accel
+    mag_ref = nominal.mag_si(mag) if domain == 'counts' else mag
+    acc_fit = fit_ellipsoid(accel, G0, min_coverage=min_coverage, name='accel', reference=acc_ref)
+    mag_fit = fit_ellipsoid(mag, field_strength_T, min_coverage=min_coverage, name='mag',
+                            reference=mag_ref)
     if domain == 'counts':
         # SI = R^T S (raw - b): chip axes -> sensor axes as in ChannelModel.to_si
         acc_fit.matrix = accel_model(accel_range).alignment.T @ acc_fit.matrix
@@ -466,7 +474,8 @@ class _Doc:
 
 
 def _common(doc: _Doc) -> dict[str, Any]:
-    bias = doc.array('gyro.bias_rad_s', (3,)) if doc.get('gyro', False) is not None else np.zeros(3)
+    present = doc.get('gyro.bias_rad_s', required=False) is not None
+    bias = doc.array('gyro.bias_rad_s', (3,)) if present else np.zeros(3)
     return {'node_id': doc.integer('node_id', required=False), 'gyro_bias': bias,
             'date': doc.string('date'), 'sensor': doc.string('sensor', False),
             'note': doc.string('note', False)}

@@ -1,0 +1,262 @@
+"""`wimu calibrate`: the 12-pose (min/max) or ellipsoid calibration of sensors.
+
+Live: reads the sensor link itself (``--source serial|sf|sim``) and writes
+``<calibration-dir>/sensor_<id>.yaml`` per sensor. Offline ellipsoid fit:
+``--method ellipsoid --from-bag BAG --prefix P --out FILE`` on the SI topics
+``P/imu/data_raw`` and ``P/imu/mag`` (the fit then applies on top of the
+Shimmer2r default counts->SI conversion).
+"""
+from __future__ import annotations
+
+import argparse
+import socket
+import sys
+import time
+from collections import deque
+from pathlib import Path
+from typing import Callable, Optional, TextIO
+
+import numpy as np
+
+from wimu_ros.core import calib_procedure as proc
+from wimu_ros.core import calibration as cal
+from wimu_ros.core.types import RawSample
+
+Poll = Callable[[], Optional[list[RawSample]]]
+"""Returns the samples that arrived (maybe none) or None when the link has closed."""
+
+
+class LinkSource:
+    """``SampleSource`` of one node id over a polled link (serial or SerialForwarder)."""
+
+    def __init__(self, poll: Poll, node_id: int, timeout: float = 5.0,
+                 close: Callable[[], None] = lambda: None) -> None:
+        self.poll, self.node_id, self.timeout, self.close = poll, node_id, timeout, close
+        self._queue: deque[RawSample] = deque()
+        self._ended = False
+
+    def _pull(self) -> None:
+        got = self.poll()
+        if got is None:
+            self._ended = True
+            return
+        self._queue.extend(s for s in got if s.node_id == self.node_id)
+
+    def read(self) -> Optional[RawSample]:
+        deadline = time.monotonic() + self.timeout
+        while not self._queue:
+            if self._ended or time.monotonic() > deadline:
+                return None
+            self._pull()
+        return self._queue.popleft()
+
+    def flush(self, budget: float = 0.5) -> None:
+        """Drop what arrived while the user read the prompt (drains for up to ``budget`` s)."""
+        self._queue.clear()
+        deadline = time.monotonic() + budget
+        while not self._ended and time.monotonic() < deadline:
+            before = len(self._queue)
+            self._pull()
+            if len(self._queue) == before:
+                break
+        self._queue.clear()
+
+
+def _driver(layout: str):
+    from wimu_ros.core.driver_core import DriverCore
+    from wimu_ros.core.layout import PacketDecoder
+    decoder = PacketDecoder.from_config(layout or None)
+    return DriverCore(decoder, sensors={}, rate_hz=20.0, unknown_policy='publish')
+
+
+def open_serial(port: str, baud: int, layout: str = '') -> tuple[Poll, Callable[[], None]]:
+    """Poll function over a serial port (pyserial URL accepted, e.g. a pty path)."""
+    import serial
+    link = serial.serial_for_url(port, baudrate=baud, timeout=0.05)
+    core = _driver(layout)
+
+    def poll() -> Optional[list[RawSample]]:
+        data = link.read(max(1, link.in_waiting))
+        return [r.raw for r in core.feed(data, time.time())] if data else []
+    return poll, link.close
+
+
+def open_sf(host: str, port: int, layout: str = '') -> tuple[Poll, Callable[[], None]]:
+    """Poll function over a SerialForwarder TCP connection (after the 'U ' handshake)."""
+    from wimu_ros.core.framing import SF_HANDSHAKE, SfDecoder, sf_check_handshake
+    sock = socket.create_connection((host, port), timeout=5.0)
+    sock.sendall(SF_HANDSHAKE)
+    reply = b''
+    while len(reply) < 2:
+        chunk = sock.recv(2 - len(reply))
+        if not chunk:
+            raise ConnectionError(f'{host}:{port}: closed during the SerialForwarder handshake')
+        reply += chunk
+    sf_check_handshake(reply)
+    sock.settimeout(0.05)
+    core, sf = _driver(layout), SfDecoder()
+
+    def poll() -> Optional[list[RawSample]]:
+        try:
+            data = sock.recv(4096)
+        except socket.timeout:
+            return []
+        if not data:
+            return None
+        now = time.time()
+        return [r.raw for pkt in sf.feed(data) for r in core.feed_packet(pkt, now)]
+    return poll, sock.close
+
+
+def read_bag_si(bag: str, prefix: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(accel, mag, gyro) SI rows from ``P/imu/data_raw`` and ``P/imu/mag`` of a bag."""
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+    p = '/' + prefix.strip('/') if prefix.strip('/') else ''
+    want = {f'{p}/imu/data_raw': 'imu', f'{p}/imu/mag': 'mag'}
+    acc, gyr, mag = [], [], []
+    try:
+        reader = AnyReader([Path(bag)], default_typestore=get_typestore(Stores.ROS2_JAZZY))
+        reader.open()
+    except Exception as exc:  # rosbags has several reader error types
+        raise cal.CalibrationError(f'{bag}: cannot open bag: {exc}') from None
+    try:
+        conns = [c for c in reader.connections if c.topic in want]
+        for topic in want:
+            if not any(c.topic == topic for c in conns):
+                have = sorted({c.topic for c in reader.connections})
+                raise cal.CalibrationError(f'{bag}: topic {topic} not found (bag has {have})')
+        for conn, _, raw in reader.messages(connections=conns):
+            msg = reader.deserialize(raw, conn.msgtype)
+            if want[conn.topic] == 'imu':
+                a, w = msg.linear_acceleration, msg.angular_velocity
+                acc.append((a.x, a.y, a.z))
+                gyr.append((w.x, w.y, w.z))
+            else:
+                m = msg.magnetic_field
+                mag.append((m.x, m.y, m.z))
+    finally:
+        reader.close()
+    return np.array(acc, dtype=float), np.array(mag, dtype=float), np.array(gyr, dtype=float)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Options shared by `wimu calibrate` and the `calibrate` node (every default non-None)."""
+    p.add_argument('--method', choices=('minmax', 'ellipsoid'), default='minmax',
+                   help='minmax: the paper\'s 12 poses; ellipsoid: turn the sensor freely')
+    p.add_argument('--source', choices=('serial', 'sf', 'sim'), default='serial')
+    p.add_argument('--port', default='/dev/ttyUSB0', help='serial port (or pyserial URL)')
+    p.add_argument('--baud', type=int, default=115200)
+    p.add_argument('--sf-host', default='127.0.0.1')
+    p.add_argument('--sf-port', type=int, default=9002)
+    p.add_argument('--layout', default='', help='payload layout file or name (default: wimu)')
+    p.add_argument('--node-id', type=int, action='append', default=[],
+                   help='sensor node id to calibrate (repeat for several; default 1)')
+    p.add_argument('--calibration-dir', default='.', help='where sensor_<id>.yaml are written')
+    p.add_argument('--out', default='', help='output file (one sensor only)')
+    p.add_argument('--samples-per-pose', type=int, default=100)
+    p.add_argument('--window', type=int, default=20, help='still-detection window (samples)')
+    p.add_argument('--still-std', type=float, default=4.0,
+                   help='still when each accel axis std over the window is below this (counts)')
+    p.add_argument('--samples', type=int, default=1200,
+                   help='ellipsoid: samples of free rotation (1200 = 1 min at 20 Hz)')
+    p.add_argument('--min-coverage', type=float, default=0.6,
+                   help='ellipsoid: refuse below this fraction of orientations covered')
+    p.add_argument('--field-strength', type=float, default=cal.DEFAULT_FIELD_STRENGTH_T,
+                   help='local magnetic field strength (T) written to the file')
+    p.add_argument('--inclination', type=float, default=41.0, help='magnetic inclination (deg)')
+    p.add_argument('--accel-range', choices=('1.5g', '6g'), default='1.5g')
+    p.add_argument('--from-bag', default='', help='ellipsoid offline: read this bag')
+    p.add_argument('--prefix', default='', help='with --from-bag: topics P/imu/data_raw, P/imu/mag')
+    p.add_argument('--timeout', type=float, default=5.0, help='seconds without data = link lost')
+
+
+def register(subparsers, name: str, help_text: str) -> argparse.ArgumentParser:
+    parser = subparsers.add_parser(name, help=help_text, description=__doc__,
+                                   formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(parser)
+    parser.set_defaults(func=run)
+    return parser
+
+
+def _output_path(args, node_id: Optional[int]) -> Path:
+    if args.out:
+        return Path(args.out)
+    if node_id is None:
+        raise cal.CalibrationError('--out FILE or --node-id is needed to name the output file')
+    return cal.path_for_node(args.calibration_dir, node_id)
+
+
+def _from_bag(args, out: TextIO) -> int:
+    if args.method != 'ellipsoid':
+        raise cal.CalibrationError('--from-bag works with --method ellipsoid only')
+    if len(args.node_id) > 1:
+        raise cal.CalibrationError('--from-bag calibrates one sensor: give at most one --node-id')
+    node_id = args.node_id[0] if args.node_id else None
+    acc, mag, gyr = read_bag_si(args.from_bag, args.prefix)
+    sensor = args.prefix.strip('/').rsplit('/', 1)[-1] or None
+    result = cal.ellipsoid_from_samples(
+        acc, mag, domain='si', accel_range=args.accel_range, field_strength_T=args.field_strength,
+        gyro=gyr, min_coverage=args.min_coverage, node_id=node_id, sensor=sensor)
+    path = cal.save(result, _output_path(args, node_id))
+    out.write(f'{args.from_bag} {args.prefix or "/"}: {len(acc)} IMU and {len(mag)} mag samples\n')
+    out.write(proc.describe_ellipsoid(result) + f'\nwrote {path}\n')
+    return 0
+
+
+def _source(args, node_id: int, pose_of) -> LinkSource | proc.SimulatedPoseSource:
+    if args.source == 'sim':
+        return proc.SimulatedPoseSource(pose_of, accel_range=args.accel_range, node_id=node_id,
+                                        field_strength_T=args.field_strength,
+                                        inclination_deg=args.inclination)
+    if args.source == 'serial':
+        poll, close = open_serial(args.port, args.baud, args.layout)
+    else:
+        poll, close = open_sf(args.sf_host, args.sf_port, args.layout)
+    return LinkSource(poll, node_id, args.timeout, close)
+
+
+def calibrate_live(args, inp: TextIO, out: TextIO) -> int:
+    """Run the chosen procedure for each --node-id; each result saved on its own."""
+    ids = args.node_id or [1]
+    if args.out and len(ids) > 1:
+        raise cal.CalibrationError('--out names one file: calibrate one --node-id at a time')
+    for node_id in ids:
+        path = _output_path(args, node_id)
+        holder: list = []
+        source = _source(args, node_id, lambda: holder[0].pose if holder else None)
+        if args.method == 'minmax':
+            p = proc.TwelvePoseProcedure(
+                source, inp, out, node_id=node_id, samples_per_pose=args.samples_per_pose,
+                window=args.window, still_std=args.still_std, field_strength_T=args.field_strength,
+                inclination_deg=args.inclination, accel_range=args.accel_range)
+            holder.append(p)
+        else:
+            p = proc.FreeRotationProcedure(
+                source, inp, out, n_samples=args.samples, node_id=node_id,
+                accel_range=args.accel_range, field_strength_T=args.field_strength,
+                min_coverage=args.min_coverage)
+        try:
+            result = p.run()
+        finally:
+            close = getattr(source, 'close', None)
+            if close:
+                close()
+        out.write(f'wrote {cal.save(result, path)}\n')
+        out.flush()
+    return 0
+
+
+def run(args, inp: TextIO = sys.stdin, out: TextIO = sys.stdout) -> int:
+    """Entry point: 0 written, 1 aborted or refused (message on stderr)."""
+    try:
+        if args.from_bag:
+            return _from_bag(args, out)
+        return calibrate_live(args, inp, out)
+    except proc.Aborted as exc:
+        print(f'calibration aborted, nothing written for this sensor: {exc}', file=sys.stderr)
+    except cal.CalibrationError as exc:
+        print(f'calibration refused: {exc}', file=sys.stderr)
+    except (OSError, ValueError) as exc:
+        print(f'calibration failed: {exc}', file=sys.stderr)
+    return 1
