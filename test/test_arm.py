@@ -79,3 +79,104 @@ def test_paper_and_exact_agree_where_the_paper_is_exact():
     pj = arm.paper_joint_angles(rpy1, np.array(frames.angles_from_rotation(R2)))
     assert pj[3] == pytest.approx(D(60), abs=1e-9)
     assert abs(np.degrees(pj[4]) - 35) > 1.0
+
+
+# ---------------------------------------------------------------- ISB
+
+# World-frame rotations of the hanging right arm (facing north): sensor x down, y east, z south
+R_HANG = frames.rotation_from_angles(0.0, 0.0, 0.0)
+
+
+def world_rot(axis, deg):
+    return Rotation.from_rotvec(np.asarray(axis, float) * D(deg)).as_matrix()
+
+
+EAST, NORTH, UP = [1, 0, 0], [0, 1, 0], [0, 0, 1]
+
+
+@pytest.mark.parametrize('R_upper, flex, expect', [
+    # hanging, elbow straight: all 0 (plane of elevation 0 by the gimbal convention)
+    (R_HANG, 0, [0, 0, 0, 0, 0]),
+    # abduction 90: x turns from down to east about north by -90; plane 0, elevation 90
+    (world_rot(NORTH, -90) @ R_HANG, 0, [90, 0, 0, 0, 0]),
+    # forward flexion 90: x turns to north about east by +90; plane 90. Y-X-Y property:
+    # Rz(90) = Ry(90) Rx(-90) Ry(-90) (X -> Y, Y -> -X by hand), so axial is -90
+    (world_rot(EAST, 90) @ R_HANG, 0, [90, 90, -90, 0, 0]),
+    # abduction 180 (arm up through the side): gimbal, plane 0, axial 0
+    (world_rot(NORTH, -180) @ R_HANG, 0, [180, 0, 0, 0, 0]),
+    # flexion 180 (up through the front): same direction, humerus turned 180 about
+    # the vertical relative to the abduction path: axial 180 (Codman's paradox)
+    (world_rot(EAST, 180) @ R_HANG, 0, [180, 0, 180, 0, 0]),
+    # hanging, elbow 90 (forearm forward), humerus turned so the forearm points west
+    # (medial for the right arm): internal rotation +90
+    (world_rot(UP, 90) @ R_HANG, 90, [0, 0, 90, 90, 0]),
+    # same turned east: external rotation -90
+    (world_rot(UP, -90) @ R_HANG, 90, [0, 0, -90, 90, 0]),
+    # abducted 90 then elbow flexed 90: forearm points forward
+    (world_rot(NORTH, -90) @ R_HANG, 90, [90, 0, 0, 90, 0]),
+])
+def test_isb_known_postures(R_upper, flex, expect):
+    R_fore = frames.forearm_rotation(R_upper, D(flex), 0.0)
+    out = arm.isb_joint_angles(R_upper, R_fore)
+    np.testing.assert_allclose(frames.wrap_pi(out - D(expect)), 0, atol=1e-9)
+
+
+def isb_synth(plane, elev, axial, flex, carry, pron, heading=0.0):
+    """Sensor rotations from ISB angles (right arm), the forward model."""
+    P = arm._ISB_FROM_SENSOR
+    T = arm.thorax_frame(heading)
+    H = T @ frames.rot_y(plane) @ frames.rot_x(-elev) @ frames.rot_y(axial)
+    rz = Rotation.from_rotvec(np.stack([0 * flex, 0 * flex, flex], -1)).as_matrix()
+    F = H @ rz @ frames.rot_x(carry) @ frames.rot_y(pron)
+    return H @ P.T, F @ P.T
+
+
+def test_isb_recovers_random_angles_and_heading():
+    rng = np.random.default_rng(11)
+    n = 400
+    a = [rng.uniform(-3.1, 3.1, n), rng.uniform(0.01, np.pi - 0.01, n), rng.uniform(-3.1, 3.1, n),
+         rng.uniform(0, 2.6, n), rng.uniform(-0.3, 0.3, n), rng.uniform(-3.1, 3.1, n)]
+    R1, R2 = isb_synth(*a, heading=D(-120))
+    out = arm.isb_joint_angles(R1, R2, heading=D(-120))
+    want = np.stack([a[1], a[0], a[2], a[3], a[5]], -1)
+    np.testing.assert_allclose(frames.wrap_pi(out - want), 0, atol=1e-9)
+    # an explicit thorax frame gives the same numbers; quaternions too
+    T = np.broadcast_to(arm.thorax_frame(D(-120)), (n, 3, 3))
+    q1, q2 = Rotation.from_matrix(R1).as_quat(), Rotation.from_matrix(R2).as_quat()
+    np.testing.assert_allclose(arm.isb_joint_angles(q1, q2, R_thorax=T), out, atol=1e-9)
+
+
+def test_isb_elbow_matches_the_frames_elbow_model():
+    R1, R2, f, s = random_arm(300, 4)
+    out = arm.isb_joint_angles(R1, R2)
+    np.testing.assert_allclose(out[:, 3], f, atol=1e-9)
+    np.testing.assert_allclose(frames.wrap_pi(out[:, 4] + s), 0, atol=1e-9)
+
+
+def test_isb_left_arm_is_mirrored():
+    # left arm abducted 90 to the west: about north by +90
+    R1 = world_rot(NORTH, 90) @ R_HANG
+    out = arm.isb_joint_angles(R1, frames.forearm_rotation(R1, D(30), 0.0), side='left')
+    np.testing.assert_allclose(out, D([90, 0, 0, 30, 0]), atol=1e-9)
+    # left forearm pointed medially (east) from hanging with elbow 90: internal +90
+    R1 = world_rot(UP, -90) @ R_HANG
+    out = arm.isb_joint_angles(R1, frames.forearm_rotation(R1, D(90), 0.0), side='left')
+    np.testing.assert_allclose(out, D([0, 0, 90, 90, 0]), atol=1e-9)
+    with pytest.raises(ValueError, match='right, left'):
+        arm.isb_joint_angles(R1, R1, side='up')
+
+
+def test_isb_finite_and_elevation_continuous_through_the_poles():
+    # sweep through hanging (elevation 0) and up (180) in the flexion plane, with twist
+    t = np.linspace(-D(200), D(200), 801)
+    R1 = Rotation.from_rotvec(np.outer(t, EAST)).as_matrix() @ R_HANG @ frames.rot_x(D(25))
+    R2 = frames.forearm_rotation(R1, D(45), D(10))
+    out = arm.isb_joint_angles(R1, R2)
+    assert np.all(np.isfinite(out))
+    np.testing.assert_allclose(out[:, 0], np.arccos(np.cos(t)), atol=1e-9)  # elevation = |t| folded
+    assert np.max(np.abs(np.diff(out[:, 0]))) < 2 * (t[1] - t[0])
+    # carrying angle +-90 (forearm along the flexion axis): defined, pronation 0
+    R1, R2 = isb_synth(0.3, 0.5, 0.2, 0.7, np.pi / 2, 0.4)
+    out = arm.isb_joint_angles(R1, R2)
+    assert np.all(np.isfinite(out)) and out[4] == 0.0
+    assert out[3] == pytest.approx(0.7 + 0.4, abs=1e-9)

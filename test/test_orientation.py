@@ -248,3 +248,19 @@ def test_fused_without_gyro_falls_back_to_ecompass():
     assert r.fallback and not e.fallback
     np.testing.assert_array_equal(r.quat, e.quat)
     assert r.valid
+
+
+EXTREME = st.sampled_from([0.0, 1e-300, -1e-5, 3e-5, 9.8, -9.8, 1e100, 1e300, np.nan, np.inf, -np.inf])
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.sampled_from(METHODS), st.lists(EXTREME, min_size=9, max_size=9),
+       st.sampled_from([0.01, 0.0, -1.0, np.nan]))
+def test_any_input_gives_finite_unit_quaternion(name, v, dt):
+    meth = make_method(name)
+    good_a, good_m = readings(frames.rotation_from_angles(1.0, 0.5, 0.2))
+    meth.update(good_a, good_m, np.zeros(3), 0.01)
+    for r in (meth.update(v[0:3], v[3:6], v[6:9], dt),
+              meth.update(good_a, good_m, np.zeros(3), 0.01)):
+        assert np.all(np.isfinite(r.quat)) and np.isclose(np.linalg.norm(r.quat), 1.0)
+        assert np.all(np.isfinite([r.pitch, r.yaw, r.roll]))

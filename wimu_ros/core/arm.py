@@ -89,3 +89,80 @@ def joint_angles(R_upper, R_forearm) -> np.ndarray:
     pitch, yaw, roll = frames.angles_from_rotation(R1)
     flex, rot = frames.elbow_from_rotations(R1, R2)
     return np.stack(np.broadcast_arrays(pitch, yaw, roll, flex, rot), axis=-1)
+
+
+def thorax_frame(heading: float = 0.0) -> np.ndarray:
+    """ISB thorax axes in ENU for an upright subject facing ``heading``.
+
+    ``heading`` is CCW from north (the paper's yaw sense). Columns: X anterior
+    (the facing direction), Y superior (up), Z to the subject's right.
+    """
+    c, s = np.cos(heading), np.sin(heading)
+    return np.array([[-s, 0.0, c],
+                     [c, 0.0, s],
+                     [0.0, 1.0, 0.0]])
+
+
+def _isb_shoulder(R: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Y-X-Y of thorax -> humerus: R = Ry(plane) Rx(-elevation) Ry(axial)."""
+    s_el = np.hypot(R[..., 0, 1], R[..., 2, 1])
+    elev = np.arctan2(s_el, R[..., 1, 1])
+    lock = s_el < GIMBAL_SIN
+    plane = np.where(lock, 0.0, np.arctan2(-R[..., 0, 1], -R[..., 2, 1]))
+    axial = np.where(lock, np.arctan2(R[..., 0, 2], R[..., 0, 0]),
+                     np.arctan2(-R[..., 1, 0], R[..., 1, 2]))
+    return plane, elev, axial
+
+
+def _isb_elbow(R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Z-X-Y of humerus -> forearm: R = Rz(flexion) Rx(carrying) Ry(pronation)."""
+    c_carry = np.hypot(R[..., 2, 0], R[..., 2, 2])
+    lock = c_carry < GIMBAL_SIN
+    flex = np.where(lock, np.arctan2(R[..., 1, 0], R[..., 0, 0]),
+                    np.arctan2(-R[..., 0, 1], R[..., 1, 1]))
+    pron = np.where(lock, 0.0, np.arctan2(-R[..., 2, 0], R[..., 2, 2]))
+    return flex, pron
+
+
+def isb_joint_angles(R_upper, R_forearm, R_thorax=None, heading: float = 0.0,
+                     side: str = 'right') -> np.ndarray:
+    """Shoulder and elbow angles after the ISB recommendation (Wu et al. 2005).
+
+    Segment frames from the sensors (worn as in ``core.frames``): Y proximal
+    along the segment (-x_s), X anterior (-z_s with the arm hanging and the
+    elbow straight), Z lateral (y_s) for the right arm. The thorax is
+    ``R_thorax`` (ISB thorax axes in ENU as columns, (..., 3, 3)) or, with no
+    thorax sensor, world-fixed: ``thorax_frame(heading)``. A left arm is
+    mirrored through the thorax sagittal plane (and the sensor's y axis) so
+    both sides share the right arm's signs.
+
+    Shoulder (thorax -> humerus, Y-X-Y): plane of elevation (0 abduction in the
+    frontal plane, +90 deg forward flexion), elevation in [0, pi] (the ISB
+    rotation about X is -elevation), axial rotation (internal rotation > 0).
+    Elbow (humerus -> forearm, Z-X-Y): flexion (> 0 flexing), pronation
+    (> 0 about the forearm's proximal axis); the carrying angle is not returned.
+    With ``core.frames``' elbow model, flexion = sigma1 and pronation = -sigma2.
+
+    Gimbal lock (documented conventions, exact rotations kept): with the arm
+    straight down or straight up the plane of elevation is 0 and the whole
+    turn about the vertical is axial rotation; with a carrying angle of
+    +-90 deg pronation is 0. All outputs are finite for every input rotation.
+
+    Inputs are matrices (..., 3, 3) or quaternions (..., 4) (x, y, z, w),
+    sensor -> ENU. Returns (..., 5) in ``JOINT_SUFFIXES`` order: elevation,
+    plane of elevation (direction), axial rotation, flexion, pronation.
+    """
+    if side not in SIDES:
+        raise ValueError(f'side must be one of {", ".join(SIDES)}, got {side!r}')
+    H = as_matrix(R_upper) @ _ISB_FROM_SENSOR
+    F = as_matrix(R_forearm) @ _ISB_FROM_SENSOR
+    T = thorax_frame(heading) if R_thorax is None else as_matrix(R_thorax)
+    R_sh = np.swapaxes(T, -1, -2) @ H
+    R_el = np.swapaxes(H, -1, -2) @ F
+    if side == 'left':
+        S = np.diag([1.0, 1.0, -1.0])
+        R_sh = S @ R_sh @ S
+        R_el = S @ R_el @ S
+    plane, elev, axial = _isb_shoulder(R_sh)
+    flex, pron = _isb_elbow(R_el)
+    return np.stack(np.broadcast_arrays(elev, plane, axial, flex, pron), axis=-1)

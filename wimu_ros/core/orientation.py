@@ -16,8 +16,8 @@ used), ``gyro`` in rad/s, all in the sensor frame of ``core.frames``. Outputs
 are sensor -> ENU quaternions in ROS order (x, y, z, w) and the paper's
 (pitch, yaw, roll) in radians (see ``core.frames``).
 
-Missing data: a sample whose ``accel`` (or ``mag``) is None or not finite is
-left out of that sensor's history; the result then comes from the samples that
+Missing data: a sample whose ``accel`` (or ``mag``) is None, not finite or
+beyond MAX_ABS is left out of that sensor's history; the result then comes from the samples that
 are there. No NaN and no exception from bad numbers ever reaches an output.
 """
 from __future__ import annotations
@@ -38,6 +38,13 @@ ArrayLike = Union[np.ndarray, list, tuple]
 
 _PARALLEL_TOL = 1e-6
 """Below this |m x up| / |m| the field is taken as vertical (no heading)."""
+
+MAX_ABS = 1e100
+"""A sample with a component beyond this counts as missing (no sensor reads it;
+its square would overflow)."""
+
+MAX_GYRO = 1e3
+"""rad/s; a gyro sample beyond this counts as missing (MEMS gyros stop near 100)."""
 
 
 @dataclass
@@ -91,11 +98,11 @@ def _dt_rows(dt: Union[float, ArrayLike], n: int) -> np.ndarray:
     return d
 
 
-def _finite_rows(a: Optional[np.ndarray], n: int) -> np.ndarray:
-    """Boolean (n,): which rows are present and finite."""
+def _finite_rows(a: Optional[np.ndarray], n: int, limit: float = MAX_ABS) -> np.ndarray:
+    """Boolean (n,): which rows are present, finite and within +-limit."""
     if a is None:
         return np.zeros(n, dtype=bool)
-    return np.all(np.isfinite(a), axis=1)
+    return np.all(np.abs(a) <= limit, axis=1)
 
 
 def _window_sum(w: np.ndarray) -> np.ndarray:
@@ -135,11 +142,7 @@ class _History:
         win = np.lib.stride_tricks.sliding_window_view(seq, N, axis=0)  # (m + 1, 3, N)
         sums = _window_sum(win[k])
         count = np.minimum(k, N)
-        with np.errstate(over='ignore', invalid='ignore'):
-            mean = sums / np.maximum(count, 1)[:, None]
-        bad = ~np.all(np.isfinite(mean), axis=1)  # overflow of huge inputs
-        mean[bad] = 0.0
-        count = np.where(bad, 0, count)
+        mean = sums / np.maximum(count, 1)[:, None]
         self.rows.extend(new[-N:])
         return mean, count
 
@@ -221,7 +224,8 @@ class PaperMethod(_MeanMethod):
         super().__init__(history_size)
         self.cos_theta = float(np.cos(np.radians(magnetic_inclination_deg)))
 
-    def _solve(self, a_mean, has_a, m_mean, has_m) -> dict:
+    def _solve(self, a_mean: np.ndarray, has_a: np.ndarray, m_mean: np.ndarray,
+               has_m: np.ndarray) -> dict:
         g = -a_mean / frames.G0
         m, m_norm = _safe_unit(m_mean)
         pitch = np.arccos(np.clip(g[:, 0], -1.0, 1.0))
@@ -262,7 +266,8 @@ class EcompassMethod(_MeanMethod):
       accelerometer attitude with yaw 0 (roll 0 if the segment is vertical).
     """
 
-    def _solve(self, a_mean, has_a, m_mean, has_m) -> dict:
+    def _solve(self, a_mean: np.ndarray, has_a: np.ndarray, m_mean: np.ndarray,
+               has_m: np.ndarray) -> dict:
         up, a_norm = _safe_unit(a_mean)
         east_raw = np.cross(m_mean, up)
         e_norm = np.linalg.norm(east_raw, axis=1)
@@ -291,7 +296,8 @@ class FusedMethod:
     VQF skips. ``history_size`` is used only by the ``ecompass`` fallback; the
     inclination is not used.
 
-    Without a usable gyro sample (None or not finite) the result is the
+    Without a usable gyro sample (None, not finite, beyond MAX_GYRO, or
+    dt not > 0) the result is the
     ``ecompass`` estimate with ``fallback`` True, and VQF is not updated.
     ``valid``: this sample's accel and mag were present and finite (VQF output)
     or the ecompass ``valid`` (fallback).
@@ -316,10 +322,7 @@ class FusedMethod:
 
     def _filter(self, dt: float) -> vqf.VQF:
         if self._vqf is None:
-            ts = self.sample_time if self.sample_time is not None else dt
-            if not (np.isfinite(ts) and ts > 0):
-                raise ValueError(f'fused: dt must be > 0 for the first gyro sample, got {dt}')
-            self._ts = float(ts)
+            self._ts = float(self.sample_time if self.sample_time is not None else dt)
             self._vqf = vqf.VQF(self._ts, tauAcc=self.tau_acc, tauMag=self.tau_mag,
                                 restBiasEstEnabled=True, motionBiasEstEnabled=True,
                                 magDistRejectionEnabled=True)
@@ -346,7 +349,7 @@ class FusedMethod:
         acc_ok = _finite_rows(acc, n)
         mag_ok = _finite_rows(mg, n)
         out = self._ecompass.batch(acc, mg, None, dts)
-        use = _finite_rows(gy, n) & np.isfinite(dts) & (dts > 0)
+        use = _finite_rows(gy, n, MAX_GYRO) & np.isfinite(dts) & (dts > 0)
         fallback = ~use
         if np.any(use):
             f = self._filter(float(dts[use][0]))
