@@ -223,7 +223,7 @@ def test_fused_converges_to_truth_in_enu():
     Rs, a, m, g = spinning(1500, dt, np.array([0.3, -0.2, 0.25]), R0)
     out = make_method('fused').batch(a, m, g, dt)
     err = np.degrees(rot_angle(quat_matrix(out['quat']), Rs))
-    assert np.max(err[-250:]) < 0.5
+    assert np.max(err) < 0.1  # measured: under 0.04 deg throughout
     assert out['valid'].all() and not out['fallback'].any()
 
 
