@@ -85,6 +85,27 @@ def test_sweep_covers_its_range_and_holds_the_rest(name, idx, lo, hi):
     assert 15.0 < rate.max() < 30.0  # slow: ~10 s each way
 
 
+@pytest.mark.parametrize('speed', sim.SPEEDS)
+def test_cycle_runs_every_sweep_smoothly_and_loops(speed):
+    traj = sim.ArmTrajectory('cycle', speed)
+    assert traj.default_duration == traj.period
+    dt = 1e-3
+    t = np.arange(-0.5, traj.period + 0.5, dt)
+    a = np.degrees(traj.angles(t))
+    rate = np.abs(np.diff(a, axis=0)).max() / dt  # continuous: no jump between pieces
+    assert rate < (30.0 if speed == 'slow' else 361.0)
+    np.testing.assert_allclose(traj.angles(0.0), traj.angles(traj.period), atol=1e-12)
+    # one full sweep of each protocol in turn, exactly that protocol's trajectory
+    begin = 0.0
+    for name in sim.SWEEP_PROTOCOLS:
+        piece = sim.ArmTrajectory(name, speed)
+        begin += sim.CYCLE_TRANSITION[speed]
+        local = np.linspace(0.0, piece.period, 50, endpoint=False)
+        np.testing.assert_allclose(traj.angles(begin + local), piece.angles(local), atol=1e-12)
+        begin += piece.period
+    assert begin == pytest.approx(traj.period)
+
+
 def test_left_arm_mirrors_the_right():
     r = sim.protocol('free', duration=10.0, rate_hz=5.0)
     left = sim.protocol('free', duration=10.0, rate_hz=5.0, side='left')

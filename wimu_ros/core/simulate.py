@@ -23,11 +23,11 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from . import frames, framing, shimmer
+from .arm import joint_names
 from .types import AmPacket
 
-JOINT_SUFFIXES = ('shoulder_elevation', 'shoulder_direction', 'shoulder_rotation',
-                  'elbow_flexion', 'forearm_rotation')
-PROTOCOLS = ('elevation', 'direction', 'rotation', 'flexion', 'pronation', 'free', 'static')
+SWEEP_PROTOCOLS = ('elevation', 'direction', 'rotation', 'flexion', 'pronation')
+PROTOCOLS = SWEEP_PROTOCOLS + ('free', 'static', 'cycle')
 SPEEDS = ('slow', 'fast')
 SEGMENTS = ('upper_arm', 'forearm')
 AM_ACCEL_MAG = 0x80
@@ -62,11 +62,8 @@ FREE_CENTRE_DEG = (90.0, 0.0, -60.0, 80.0, 0.0)
 FREE_AMPLITUDE_DEG = (45.0, 45.0, 30.0, 45.0, 60.0)
 FREE_CYCLES = (2, 3, 5, 4, 7)
 FREE_SLOW_PERIOD = 120.0
-
-
-def joint_names(side: str = 'right') -> list[str]:
-    """The five JointState names of one arm, in the angle vector's order."""
-    return [f'{side}_{s}' for s in JOINT_SUFFIXES]
+CYCLE_TRANSITION = {'slow': 8.0, 'fast': 0.8}
+"""Seconds of the smooth move between two sweeps of the ``cycle`` protocol."""
 
 
 @dataclass(frozen=True)
@@ -85,6 +82,8 @@ class ArmTrajectory:
     ``heading`` (rad) is the subject's facing direction CCW from north, added
     to alpha2 in the upper-arm rotation; the truth alpha2 stays relative to it.
     ``side='left'`` mirrors the motion (alpha2, alpha3, sigma2 negated).
+    ``cycle`` runs the five sweeps in turn, one full sweep each, each preceded
+    by a smooth move from the previous sweep's start posture (so it loops).
     """
 
     def __init__(self, name: str, speed: str = 'slow', side: str = 'right', heading: float = 0.0):
@@ -96,7 +95,15 @@ class ArmTrajectory:
             raise ValueError(f'unknown side {side!r}; choose right or left')
         self.name, self.speed, self.side, self.heading = name, speed, side, float(heading)
         self._mirror = np.array([1.0, -1.0, -1.0, 1.0, -1.0]) if side == 'left' else np.ones(5)
-        if name in SWEEPS:
+        self._pieces: list[tuple[float, ArmTrajectory]] = []
+        if name == 'cycle':
+            start = 0.0
+            for p in SWEEP_PROTOCOLS:
+                piece = ArmTrajectory(p, speed, side)
+                self._pieces.append((start + CYCLE_TRANSITION[speed], piece))
+                start += CYCLE_TRANSITION[speed] + piece.period
+            self.period = start
+        elif name in SWEEPS:
             idx, lo, hi, held = SWEEPS[name]
             amplitude = 0.5 * (hi - lo) * _DEG
             self.period = SLOW_PERIOD if speed == 'slow' else 2 * np.pi * amplitude / FAST_PEAK_RATE
@@ -119,7 +126,8 @@ class ArmTrajectory:
             self._amplitude = np.zeros(5)
             self._cycles = np.ones(5)
             self.period = SLOW_PERIOD
-        self.default_duration = SWEEPS_PER_SESSION * self.period if name != 'free' else self.period
+        once = name in ('free', 'cycle')
+        self.default_duration = self.period if once else SWEEPS_PER_SESSION * self.period
 
     def _peak_sensor_rate(self, n: int = 4000) -> float:
         """Largest angular speed (rad/s) of either segment over one period."""
@@ -133,9 +141,28 @@ class ArmTrajectory:
 
     def angles(self, t) -> np.ndarray:
         """Joint angles (..., 5) at times t: each starts at rest at centre - amplitude."""
+        if self._pieces:
+            return self._cycle_angles(np.asarray(t, dtype=float))
         t = np.asarray(t, dtype=float)[..., None]
         phase = 2 * np.pi * self._cycles * t / self.period
         return self._mirror * (self._centre - self._amplitude * np.cos(phase))
+
+    def _cycle_angles(self, t: np.ndarray) -> np.ndarray:
+        """Piecewise: cosine blend from the previous sweep's start, then one sweep."""
+        local = np.mod(t, self.period)
+        out = np.empty(t.shape + (5,))
+        prev = self._pieces[-1][1].angles(0.0)
+        for k, (begin, piece) in enumerate(self._pieces):
+            first = piece.angles(0.0)
+            blend_from = begin - CYCLE_TRANSITION[self.speed]
+            end = self._pieces[k + 1][0] - CYCLE_TRANSITION[self.speed] if k + 1 < len(self._pieces) else self.period
+            move = (local >= blend_from) & (local < begin)
+            w = 0.5 * (1 - np.cos(np.pi * (local[move] - blend_from) / CYCLE_TRANSITION[self.speed]))
+            out[move] = prev + w[:, None] * (first - prev)
+            sweep = (local >= begin) & (local < end)
+            out[sweep] = piece.angles(local[sweep] - begin)
+            prev = first
+        return out
 
     def rotations(self, t) -> tuple[np.ndarray, np.ndarray]:
         """Sensor-to-ENU rotations (R_upper, R_forearm) at times t."""

@@ -1,0 +1,105 @@
+"""wimu_simulator node: the simulated sensor network on a pty, truth on /reference/joint_states.
+
+Writes the simulated base station's TinyOS frames to a pseudo-terminal (the
+driver opens its path like a serial port; the path is logged and written to
+``port_file``) and publishes the arm's true joint angles as
+sensor_msgs/JointState, stamped with the ROS time at which that sample's
+frames were written. ``duration`` 0 runs forever; otherwise the node exits
+when the session ends. The simulation is wimu_ros.core.simulate.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Iterator
+
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+
+from wimu_ros.core import simulate
+from wimu_ros.links.pty_sim import PtySimulator
+from wimu_ros.nodes.params import Param, declare_all, positive
+
+QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+MAX_SENSORS = 20
+
+PARAMS = [
+    Param('protocol', 'cycle', 'movement protocol', choices=simulate.PROTOCOLS),
+    Param('speed', 'slow', 'slow (~10 s per sweep) or fast (peaks ~360 deg/s, ~2 g)',
+          choices=simulate.SPEEDS),
+    Param('rate_hz', 20.0, 'sample rate of every sensor, Hz', check=positive, allowed='> 0'),
+    Param('duration', 0.0, 'seconds to simulate; 0 = forever (the protocol loops)',
+          check=lambda v: float(v) >= 0, allowed='>= 0'),
+    Param('seed', 0, 'random seed: same seed, same bytes'),
+    Param('side', 'right', 'which arm: joint names start with it', choices=('right', 'left')),
+    Param('gyro', False, 'send gyro packets (AM type 0x81) instead of accel + mag (0x80)'),
+    Param('sensors', 2, f'number of sensors (1 upper arm, 2 forearm, copies up to {MAX_SENSORS})',
+          check=lambda v: 1 <= int(v) <= MAX_SENSORS, allowed=f'1..{MAX_SENSORS}'),
+    Param('magnetic_inclination_deg', 41.0, 'inclination of the simulated earth field, deg',
+          check=lambda v: -90 <= float(v) <= 90, allowed='-90..90'),
+    Param('port_file', '', 'file to write the pty path to (empty: only log it)'),
+]
+
+
+class SimulatorNode(Node):
+    def __init__(self, **kwargs):
+        super().__init__('wimu_simulator', **kwargs)
+        cfg = declare_all(self, PARAMS)
+        self.names = simulate.joint_names(cfg['side'])
+        self.pub = self.create_publisher(JointState, '/reference/joint_states', QOS)
+        self.pty = PtySimulator(self._ticks(cfg), realtime=True, on_write=self._publish)
+        self.get_logger().info(f'simulated base station on {self.pty.port} '
+                               f"({cfg['protocol']}, {cfg['speed']}, {cfg['rate_hz']} Hz, "
+                               f"{cfg['sensors']} sensors, gyro {cfg['gyro']})")
+        if cfg['port_file']:
+            path = Path(cfg['port_file'])
+            tmp = path.with_name(path.name + '.tmp')
+            tmp.write_text(self.pty.port + '\n')
+            os.replace(tmp, path)
+        self.forever = cfg['duration'] == 0
+        self.pty.start()
+        self.create_timer(0.2, self._check)
+
+    @staticmethod
+    def _ticks(cfg: dict) -> Iterator[tuple]:
+        kwargs = dict(rate_hz=float(cfg['rate_hz']), seed=int(cfg['seed']), speed=cfg['speed'],
+                      side=cfg['side'], gyro=bool(cfg['gyro']), sensors=int(cfg['sensors']),
+                      inclination_deg=float(cfg['magnetic_inclination_deg']))
+        if cfg['duration'] == 0:
+            sessions = simulate.stream_sessions(cfg['protocol'], **kwargs)
+        else:
+            sessions = iter([simulate.simulate_session(cfg['protocol'], float(cfg['duration']), **kwargs)])
+        for session in sessions:
+            yield from session.ticks()
+
+    def _publish(self, item: tuple) -> None:
+        msg = JointState()
+        msg.header.stamp = self.get_clock().now().to_msg()
+        msg.name = self.names
+        msg.position = [float(a) for a in item[2]]
+        self.pub.publish(msg)
+
+    def _check(self) -> None:
+        if self.pty.error is not None:
+            self.get_logger().error(f'simulator stopped: {self.pty.error!r}')
+            raise SystemExit(1)
+        if self.pty.finished and not self.forever:
+            self.get_logger().info(f'session done: {self.pty.frames_written} frames written, '
+                                   f'{self.pty.overflow_bytes} bytes dropped (nobody reading)')
+            raise SystemExit(0)
+
+    def close(self) -> None:
+        self.pty.stop()
+
+
+def main(args=None) -> int:
+    from wimu_ros.nodes.params import run_node
+    try:
+        return run_node(SimulatorNode, args)
+    except SystemExit as exc:
+        return int(exc.code or 0)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
