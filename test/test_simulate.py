@@ -283,6 +283,18 @@ def test_many_sensors_with_their_own_ids():
     assert [(x.node_id, x.segment) for x in left] == [(11, 'upper_arm'), (12, 'forearm')]
 
 
+def test_both_arms_share_one_link_with_their_own_ids():
+    right = sim.simulate_session('elevation', duration=2.0, rate_hz=10.0)
+    left = sim.simulate_session('elevation', duration=2.0, rate_hz=10.0, side='left',
+                                sensors=sim.default_sensors(2, node_ids=(3, 4), seed=1))
+    assert left.joint_names[0] == 'left_shoulder_elevation'
+    merged = list(sim.merge_wire(right, left))
+    assert [t for t, _ in merged] == sorted(t for t, _ in merged)
+    good, bad = oracle_deframe(b''.join(d for _, d in merged))
+    assert bad == 0 and [am_fields(p).source for p in good[:8]] == [1, 2, 3, 4, 1, 2, 3, 4]
+    assert len(good) == 80
+
+
 def test_stream_continues_time_motion_and_packet_numbers():
     chunks = sim.stream_sessions('direction', duration=2.5, rate_hz=10.0, seed=1)
     a, b = next(chunks), next(chunks)
@@ -352,6 +364,10 @@ def test_bad_arguments_name_the_culprit():
         sim.default_sensors(2, node_ids=(1, 1))
     with pytest.raises(ValueError, match='rate_hz'):
         sim.protocol('free', rate_hz=0)
+    with pytest.raises(ValueError, match=r'Faults.outages\[1\]'):
+        sim.Faults(outages=((1.0, 2.0), (3.0,)))
+    with pytest.raises(ValueError, match='Faults.drop_prob'):
+        sim.Faults(drop_prob=1.5)
 
 
 # ---------------------------------------------------------------- pty link

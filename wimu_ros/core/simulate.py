@@ -15,6 +15,7 @@ frames, with optional link faults whose exact counts are reported.
 """
 from __future__ import annotations
 
+import heapq
 import struct
 from dataclasses import dataclass, field
 from typing import Iterator, Optional, Sequence
@@ -33,7 +34,6 @@ SEGMENTS = ('upper_arm', 'forearm')
 AM_ACCEL_MAG = 0x80
 AM_ACCEL_MAG_GYRO = 0x81
 BASE_STATION_ADDR = 0x0000
-RSSI_UNKNOWN = -128
 MAG_COUNT_MIN, MAG_COUNT_MAX = -2048, 2047  # HMC5843 12-bit two's complement output
 MU0_OVER_4PI = 1e-7
 
@@ -373,6 +373,20 @@ class Faults:
     outages: tuple[tuple, ...] = ()
     weak_signal: tuple[tuple[float, float, float], ...] = ()
 
+    def __post_init__(self) -> None:
+        for name in ('garbage_prob', 'bad_crc_prob', 'drop_prob'):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f'Faults.{name} must be a probability in 0..1, got {getattr(self, name)}')
+        lo, hi = self.garbage_len
+        if not 1 <= lo <= hi:
+            raise ValueError(f'Faults.garbage_len must be (lo, hi) with 1 <= lo <= hi, got {self.garbage_len}')
+        for k, o in enumerate(self.outages):
+            if len(o) not in (2, 3) or o[0] > o[1]:
+                raise ValueError(f'Faults.outages[{k}] = {o!r}: expected (t0, t1) or (t0, t1, node_id), t0 <= t1')
+        for k, w in enumerate(self.weak_signal):
+            if len(w) != 3 or w[0] > w[1]:
+                raise ValueError(f'Faults.weak_signal[{k}] = {w!r}: expected (t0, t1, dbm), t0 <= t1')
+
 
 @dataclass
 class FaultCounts:
@@ -540,6 +554,13 @@ def simulate_session(protocol: str = 'free', duration: Optional[float] = None, r
                 wire.append(WireItem(ti, 'frame', s.node_id, framing.frame_am(pkt)))
     return Session(protocol, speed, rate_hz, side, t, traj.angles(t), sims, truth_si, raw,
                    packets, wire, counts_by_fault, am_type)
+
+
+def merge_wire(*sessions: Session) -> Iterator[tuple[float, bytes]]:
+    """(t, bytes) of several sessions on one link in time order (e.g. both arms
+    with their own node ids); at equal times the earlier session goes first."""
+    for item in heapq.merge(*(s.wire for s in sessions), key=lambda w: w.t):
+        yield item.t, item.data
 
 
 def stream_sessions(protocol: str = 'free', duration: Optional[float] = None, rate_hz: float = 20.0,
