@@ -178,7 +178,8 @@ def test_ellipsoid_refuses_poor_coverage_with_advice():
     # turning about the vertical only: gravity stays in one direction bin
     Rs = Rotation.from_euler('z', np.linspace(0, 2 * np.pi, 400)[:, None]).as_matrix()
     acc, mag, _ = tumble(truth, 400, rotations=Rs, hold=1)
-    with pytest.raises(cal.CalibrationError, match=r'accel: orientation coverage \d+% .*below 60%.*upside down'):
+    with pytest.raises(cal.CalibrationError,
+                       match=r'accel: orientation coverage \d+% .*below 60%.*upside down'):
         cal.ellipsoid_from_samples(acc, mag)
     with pytest.raises(cal.CalibrationError, match='at least 20 samples'):
         cal.fit_ellipsoid(acc[:5], G0)

@@ -9,6 +9,7 @@ Shimmer2r default counts->SI conversion).
 from __future__ import annotations
 
 import argparse
+import select
 import socket
 import sys
 import time
@@ -22,8 +23,9 @@ from wimu_ros.core import calib_procedure as proc
 from wimu_ros.core import calibration as cal
 from wimu_ros.core.types import RawSample
 
-Poll = Callable[[], Optional[list[RawSample]]]
-"""Returns the samples that arrived (maybe none) or None when the link has closed."""
+Poll = Callable[[bool], Optional[list[RawSample]]]
+"""poll(wait): samples that arrived (maybe none; waits briefly only if ``wait``),
+or None once the link has closed."""
 
 
 class LinkSource:
@@ -35,30 +37,27 @@ class LinkSource:
         self._queue: deque[RawSample] = deque()
         self._ended = False
 
-    def _pull(self) -> None:
-        got = self.poll()
+    def _pull(self, wait: bool) -> int:
+        got = self.poll(wait)
         if got is None:
             self._ended = True
-            return
+            return 0
         self._queue.extend(s for s in got if s.node_id == self.node_id)
+        return len(got)
 
     def read(self) -> Optional[RawSample]:
         deadline = time.monotonic() + self.timeout
         while not self._queue:
             if self._ended or time.monotonic() > deadline:
                 return None
-            self._pull()
+            self._pull(True)
         return self._queue.popleft()
 
     def flush(self, budget: float = 0.5) -> None:
-        """Drop what arrived while the user read the prompt (drains for up to ``budget`` s)."""
-        self._queue.clear()
+        """Drop what arrived while the user read the prompt (all that is readable now)."""
         deadline = time.monotonic() + budget
-        while not self._ended and time.monotonic() < deadline:
-            before = len(self._queue)
-            self._pull()
-            if len(self._queue) == before:
-                break
+        while not self._ended and self._pull(False) and time.monotonic() < deadline:
+            pass
         self._queue.clear()
 
 
@@ -75,8 +74,11 @@ def open_serial(port: str, baud: int, layout: str = '') -> tuple[Poll, Callable[
     link = serial.serial_for_url(port, baudrate=baud, timeout=0.05)
     core = _driver(layout)
 
-    def poll() -> Optional[list[RawSample]]:
-        data = link.read(max(1, link.in_waiting))
+    def poll(wait: bool) -> Optional[list[RawSample]]:
+        waiting = link.in_waiting
+        if not waiting and not wait:
+            return []
+        data = link.read(max(1, waiting))
         return [r.raw for r in core.feed(data, time.time())] if data else []
     return poll, link.close
 
@@ -93,14 +95,12 @@ def open_sf(host: str, port: int, layout: str = '') -> tuple[Poll, Callable[[], 
             raise ConnectionError(f'{host}:{port}: closed during the SerialForwarder handshake')
         reply += chunk
     sf_check_handshake(reply)
-    sock.settimeout(0.05)
     core, sf = _driver(layout), SfDecoder()
 
-    def poll() -> Optional[list[RawSample]]:
-        try:
-            data = sock.recv(4096)
-        except socket.timeout:
+    def poll(wait: bool) -> Optional[list[RawSample]]:
+        if not select.select([sock], [], [], 0.05 if wait else 0.0)[0]:
             return []
+        data = sock.recv(65536)
         if not data:
             return None
         now = time.time()
@@ -247,8 +247,10 @@ def calibrate_live(args, inp: TextIO, out: TextIO) -> int:
     return 0
 
 
-def run(args, inp: TextIO = sys.stdin, out: TextIO = sys.stdout) -> int:
-    """Entry point: 0 written, 1 aborted or refused (message on stderr)."""
+def run(args, inp: Optional[TextIO] = None, out: Optional[TextIO] = None) -> int:
+    """Entry point (default stdin/stdout): 0 written, 1 aborted or refused (message on stderr)."""
+    inp = sys.stdin if inp is None else inp
+    out = sys.stdout if out is None else out
     try:
         if args.from_bag:
             return _from_bag(args, out)

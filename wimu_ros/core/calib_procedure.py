@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
-from typing import Iterable, Iterator, Optional, Protocol, TextIO
+from typing import Callable, Optional, Protocol, TextIO
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -31,19 +31,6 @@ class SampleSource(Protocol):
 
     def flush(self) -> None:
         """Drop samples buffered so far (the next read is a fresh one)."""
-
-
-class IterSource:
-    """A ``SampleSource`` over any iterable of RawSample (lists, generators, bags)."""
-
-    def __init__(self, samples: Iterable[RawSample]) -> None:
-        self._it: Iterator[RawSample] = iter(samples)
-
-    def read(self) -> Optional[RawSample]:
-        return next(self._it, None)
-
-    def flush(self) -> None:
-        """Nothing is buffered: an iterator yields fresh samples only."""
 
 
 @dataclass(frozen=True)
@@ -321,7 +308,7 @@ class SimulatedPoseSource:
     given inclination, the sensor turned so the pose holds exactly.
     """
 
-    def __init__(self, pose_of, *, accel_range: str = '1.5g', noise_counts: float = 1.0,
+    def __init__(self, pose_of: Callable[[], Optional[Pose]], *, accel_range: str = '1.5g', noise_counts: float = 1.0,
                  settle: int = 10, field_strength_T: float = cal.DEFAULT_FIELD_STRENGTH_T,
                  inclination_deg: float = 41.0, node_id: int = 1, seed: int = 0) -> None:
         self.pose_of = pose_of
