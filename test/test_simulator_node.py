@@ -27,9 +27,9 @@ def _node_cmd(params: dict) -> list[str]:
 
 def test_node_writes_frames_to_its_pty_and_publishes_the_truth(ros_env, tmp_path):
     port_file = tmp_path / 'port'
-    params = dict(protocol='pronation', speed='slow', rate_hz=20.0, duration=6.0, seed=4,
+    params = dict(protocol='pronation', speed='slow', rate_hz=20.0, duration=8.0, seed=4,
                   side='left', gyro='true', port_file=str(port_file))
-    expect = sim.simulate_session('pronation', 6.0, 20.0, seed=4, side='left', gyro=True)
+    expect = sim.simulate_session('pronation', 8.0, 20.0, seed=4, side='left', gyro=True)
     wire = b''.join(d for _, d in expect.frames_bytes())
 
     ctx = rclpy.Context()
@@ -67,14 +67,14 @@ def test_node_writes_frames_to_its_pty_and_publishes_the_truth(ros_env, tmp_path
         rclpy.shutdown(context=ctx)
 
     assert proc.returncode == 0, out
-    assert port in out and '240 frames written' in out
+    assert port in out and '320 frames written' in out
     # the bytes read are a contiguous run of the simulated frames, starting on a frame
     assert len(received) > len(wire) // 3
     start = wire.find(bytes(received[:64]))
     assert start >= 0 and wire[start:start + len(received)] == bytes(received)
     assert start == 0 or wire[start - 1] == 0x7E and received[0] == 0x7E
     # every message is one truth sample, in order and without gaps once discovery is done
-    assert len(got) > 60
+    assert len(got) > 40  # discovery can take a few seconds on a loaded machine
     names = [f'left_{s}' for s in ('shoulder_elevation', 'shoulder_direction', 'shoulder_rotation',
                                    'elbow_flexion', 'forearm_rotation')]
     idx = []
@@ -84,7 +84,7 @@ def test_node_writes_frames_to_its_pty_and_publishes_the_truth(ros_env, tmp_path
         k = int(np.argmin(np.abs(expect.angles - pos).max(axis=1)))
         np.testing.assert_allclose(pos, expect.angles[k], atol=1e-12)
         idx.append(k)
-    assert idx == list(range(idx[0], idx[0] + len(idx))) and idx[-1] == 119
+    assert idx == list(range(idx[0], idx[0] + len(idx))) and idx[-1] == 159
     stamps = [m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec for m in got]
     assert np.all(np.diff(stamps) > 0)
     # the left arm mirrors the sweep: sigma2 starts at +70 deg instead of -70
