@@ -211,6 +211,21 @@ def test_si_domain_applies_on_top_of_default():
     assert ecompass_errors(res, truth).max() < 1.0
 
 
+def test_recalibrate_si_matches_calibrating_the_counts():
+    truth = TruthSensor(seed=13, cross=0.01, symmetric=True)
+    acc, mag, gyro = tumble(truth, 100)
+    d = cal.shimmer_default()
+    for c in (minmax_of(truth), cal.ellipsoid_from_samples(acc, mag, gyro=gyro, field_strength_T=FIELD_T)):
+        a, m, g = cal.recalibrate_si(c, d.accel_si(acc), d.mag_si(mag), d.gyro_si(gyro))
+        np.testing.assert_allclose(a, c.accel_si(acc), atol=1e-9)
+        np.testing.assert_allclose(m, c.mag_si(mag), atol=1e-15)
+        np.testing.assert_allclose(g, c.gyro_si(gyro), atol=1e-12)
+    si_fit = cal.ellipsoid_from_samples(d.accel_si(acc), d.mag_si(mag), domain='si', field_strength_T=FIELD_T)
+    a, m, g = cal.recalibrate_si(si_fit, d.accel_si(acc[0]), None, None)
+    np.testing.assert_allclose(a, si_fit.accel_si(acc[0]), atol=1e-9)
+    assert a.shape == (3,) and m is None and g is None
+
+
 # ------------------------------------------------------------------ files
 
 def _samples():

@@ -275,6 +275,31 @@ class EllipsoidCalibration(Calibration):
                 'accel': self.accel.to_dict(), 'mag': self.mag.to_dict()}
 
 
+def recalibrate_si(calib: Calibration, accel=None, mag=None, gyro=None,
+                   accel_range: str = '1.5g') -> tuple[Optional[np.ndarray], ...]:
+    """Apply ``calib`` to SI data that a driver produced with the Shimmer2r defaults.
+
+    For offline tools on recorded ``imu/data_raw`` and ``imu/mag``: each given
+    (n, 3) or (3,) array goes back to counts with the default model and
+    through ``calib``; an ellipsoid fit made on SI data applies directly.
+    Arguments left None come back as None.
+    """
+    nominal = {'accel': accel_model(accel_range), 'mag': shimmer.MAG, 'gyro': shimmer.GYRO}
+    conv = {'accel': calib.accel_si, 'mag': calib.mag_si, 'gyro': calib.gyro_si}
+    out: list[Optional[np.ndarray]] = []
+    for name, si in (('accel', accel), ('mag', mag), ('gyro', gyro)):
+        if si is None:
+            out.append(None)
+            continue
+        rows, single = _rows(si)
+        if isinstance(calib, EllipsoidCalibration) and calib.domain == 'si' and name != 'gyro':
+            res = getattr(calib, name).apply(rows)
+        else:
+            res = conv[name](nominal[name].to_raw(rows))
+        out.append(_out(res, single))
+    return tuple(out)
+
+
 # ---------------------------------------------------------------- ellipsoid fit
 
 def direction_bins(n: int = 26) -> np.ndarray:
