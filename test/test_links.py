@@ -1,0 +1,241 @@
+"""Links over real pty pairs and loopback sockets: faults end to end, unplug/replug, SF client."""
+from __future__ import annotations
+
+import os
+import socket
+import threading
+import time
+import tty
+
+import pytest
+
+from wimu_ros.core.driver_core import DriverCore
+from wimu_ros.core.framing import SF_HANDSHAKE, encode_am, frame_am, sf_encode
+from wimu_ros.core.layout import PacketDecoder
+from wimu_ros.core.types import AmPacket
+from wimu_ros.links.serial_link import SerialLink
+from wimu_ros.links.sf import SfLink
+
+WIMU = PacketDecoder.from_config()
+FAST = {'backoff_initial': 0.02, 'backoff_max': 0.1}
+
+
+def wait_for(cond, timeout: float = 10.0) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(0.01)
+    return cond()
+
+
+def frame(node: int, n: int) -> bytes:
+    return frame_am(WIMU.encode(node, 0x80, n, -55, [2048, 2048, 2149], [100, 0, 0]))
+
+
+class Collector:
+    def __init__(self, core: DriverCore):
+        self.core = core
+        core.log = self.log
+        self.readings = []
+        self.logs: list[tuple[str, str]] = []
+        self.lock = threading.RLock()
+
+    def on_bytes(self, data: bytes, rx_time: float) -> None:
+        with self.lock:
+            self.readings += self.core.feed(data, rx_time)
+
+    def on_packet(self, packet: bytes, rx_time: float) -> None:
+        with self.lock:
+            self.readings += self.core.feed_packet(packet, rx_time)
+
+    def log(self, level: str, msg: str) -> None:
+        with self.lock:
+            self.logs.append((level, msg))
+
+    def numbers(self, node: int = 1) -> list[int]:
+        with self.lock:
+            return [r.packet_number for r in self.readings if r.node_id == node]
+
+
+class Pty:
+    """A pty pair whose slave is reachable through a stable symlink (a 'device')."""
+
+    def __init__(self, link_path: str):
+        self.path = link_path
+        self.plug()
+
+    def plug(self) -> None:
+        self.master, self.slave = os.openpty()
+        tty.setraw(self.slave)
+        tmp = self.path + '.tmp'
+        os.symlink(os.ttyname(self.slave), tmp)
+        os.replace(tmp, self.path)
+
+    def unplug(self) -> None:
+        os.unlink(self.path)
+        os.close(self.master)
+        os.close(self.slave)
+
+    def write(self, data: bytes) -> None:
+        os.write(self.master, data)
+
+
+@pytest.fixture
+def device(tmp_path):
+    pty = Pty(str(tmp_path / 'ttyWIMU'))
+    yield pty
+    try:
+        pty.unplug()
+    except OSError:
+        pass
+
+
+def test_serial_faults_end_to_end_over_pty(device):
+    col = Collector(DriverCore(WIMU, {1: 'upper_arm', 2: 'forearm'}, 20.0))
+    link = SerialLink(device.path, col.on_bytes, col.log, baud=115200, **FAST)
+    link.start()
+    try:
+        assert link.wait_connected(10)
+        bad_crc = bytearray(frame(1, 100))
+        bad_crc[4] ^= 0x40
+        pkt = WIMU.encode(1, 0x80, 101, -55, [0, 0, 0], [0, 0, 0])
+        lying = frame_am(AmPacket(pkt.dest, pkt.src, 3, pkt.group, pkt.am_type, pkt.payload))
+        truncated = frame(1, 102)[:9]
+        stream = (b'\xaa\xbb' + frame(1, 0) + bytes(bad_crc) + frame(1, 1) + lying + frame(2, 0) +
+                  truncated + frame(1, 2) + frame(7, 0) + frame(1, 3))
+        for i in range(0, len(stream), 7):      # dribble it in small writes
+            device.write(stream[i:i + 7])
+        assert wait_for(lambda: len(col.numbers(1)) == 4)
+        assert col.numbers(1) == [0, 1, 2, 3] and col.numbers(2) == [0] and col.numbers(7) == [0]
+        assert col.core.link_counts() == {'garbage_bytes': 2, 'bad_crc': 2, 'bad_length': 1}
+        assert [m for lv, m in col.logs if 'unknown node id' in m] == [
+            'unknown node id 7 (not in sensors): publishing it as sensor_7']
+        assert link.reconnects == 0 and link.connects == 1
+    finally:
+        link.stop()
+
+
+def test_unplug_and_replug_resumes(device):
+    col = Collector(DriverCore(WIMU, {1: 'upper_arm'}, 20.0))
+    link = SerialLink(device.path, col.on_bytes, col.log, **FAST)
+    link.start()
+    try:
+        assert link.wait_connected(10)
+        device.write(b''.join(frame(1, n) for n in range(5)))
+        assert wait_for(lambda: len(col.numbers()) == 5)
+        device.unplug()
+        assert wait_for(lambda: not link.connected and link.failures >= 2)
+        device.plug()
+        assert wait_for(lambda: link.connected)
+        device.write(b''.join(frame(1, n) for n in range(5, 10)))
+        assert wait_for(lambda: len(col.numbers()) == 10)
+        assert col.numbers() == list(range(10))
+        assert link.reconnects == 1 and link.connects == 2
+        errors = [m for lv, m in col.logs if lv == 'error']
+        # the outage is logged once; failed reopens only at debug level
+        assert len(errors) == 1 and 'link lost' in errors[0]
+        assert any('still unavailable' in m for lv, m in col.logs if lv == 'debug')
+        assert [m for lv, m in col.logs if lv == 'info'][-1].endswith('link up again')
+    finally:
+        link.stop()
+    assert not link.connected
+
+
+def test_missing_port_named_once_then_retried(tmp_path):
+    path = str(tmp_path / 'ttyNOPE')
+    col = Collector(DriverCore(WIMU, {1: 'upper_arm'}, 20.0))
+    link = SerialLink(path, col.on_bytes, col.log, **FAST)
+    link.start()
+    pty = None
+    try:
+        assert wait_for(lambda: link.failures >= 3)
+        errors = [m for lv, m in col.logs if lv == 'error']
+        assert errors == [f'serial port {path}: cannot open (serial port {path} does not exist); '
+                          'retrying with backoff']
+        pty = Pty(path)
+        assert wait_for(lambda: link.connected)
+        pty.write(frame(1, 42))
+        assert wait_for(lambda: col.numbers() == [42])
+        assert link.reconnects == 1
+    finally:
+        link.stop()
+        if pty:
+            pty.unplug()
+
+
+class TinySfServer:
+    """An independent SerialForwarder for the client test: one scripted session per accept."""
+
+    def __init__(self, sessions: list[bytes], greeting: bytes = SF_HANDSHAKE):
+        self.sock = socket.create_server(('127.0.0.1', 0))
+        self.port = self.sock.getsockname()[1]
+        self.sessions = list(sessions)
+        self.greeting = greeting
+        self.received: list[bytes] = []
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        for data in self.sessions:
+            conn, _ = self.sock.accept()
+            with conn:
+                conn.sendall(self.greeting)
+                self.received.append(conn.recv(2))
+                conn.sendall(data)
+                conn.shutdown(socket.SHUT_WR)
+                conn.recv(16)    # until the client closes its side
+        self.sock.close()
+
+
+def test_sf_client_handshake_golden_and_reconnect():
+    golden = bytes.fromhex('0c00ffff0007047d0a7e7d0045')
+    pkt = WIMU.encode(1, 0x80, 9, -50, [2048, 2048, 2149], [0, 0, 0])
+    second = sf_encode(encode_am(pkt))
+    server = TinySfServer([golden, second[:5], second + second])
+    got = []
+    logs = []
+    link = SfLink('127.0.0.1', lambda p, t: got.append(p), lambda lv, m: logs.append((lv, m)),
+                  port=server.port, **FAST)
+    link.start()
+    try:
+        assert wait_for(lambda: len(got) == 3)
+        assert got[0] == golden[1:]
+        # a packet cut by a closed connection is dropped, not glued to the next session
+        assert got[1:] == [encode_am(pkt), encode_am(pkt)]
+        assert server.received == [b'U ', b'U ', b'U ']
+        assert link.reconnects == 2 and link.delivers_packets
+        assert wait_for(lambda: sum(1 for lv, m in list(logs)
+                                    if lv == 'error' and 'closed by the SerialForwarder' in m) == 3)
+    finally:
+        link.stop()
+
+
+def test_sf_client_rejects_bad_handshake_and_keeps_trying():
+    server = TinySfServer([b'', b''], greeting=b'HT')
+    logs = []
+    link = SfLink('127.0.0.1', lambda p, t: None, lambda lv, m: logs.append((lv, m)),
+                  port=server.port, **FAST)
+    link.start()
+    try:
+        assert wait_for(lambda: link.failures >= 2)
+        assert link.connects == 0
+        assert "expected 55 xx, got '48 54'" in [m for lv, m in logs if lv == 'error'][0]
+    finally:
+        link.stop()
+
+
+def test_driver_core_through_sf_link():
+    packets = b''.join(sf_encode(encode_am(WIMU.encode(2, 0x80, n, -50, [2048] * 3, [0] * 3)))
+                       for n in range(65534, 65536)) + sf_encode(
+        encode_am(WIMU.encode(2, 0x80, 1, -50, [2048] * 3, [0] * 3)))
+    server = TinySfServer([packets])
+    col = Collector(DriverCore(WIMU, {2: 'forearm'}, 20.0))
+    link = SfLink('127.0.0.1', col.on_packet, col.log, port=server.port, **FAST)
+    link.start()
+    try:
+        assert wait_for(lambda: len(col.numbers(2)) == 3)
+        assert col.numbers(2) == [65534, 65535, 1]
+        assert col.core.health[2].lost == 1
+    finally:
+        link.stop()
