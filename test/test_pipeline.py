@@ -1,0 +1,133 @@
+"""core.pipeline: simulated bytes -> DriverCore -> orientation -> joint angles, the nodes' rules."""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from wimu_ros.core import arm
+from wimu_ros.core.orientation import make_method
+from wimu_ros.core.pairing import DtRule
+from wimu_ros.core.pipeline import (JointSeries, PipelineError, evaluate_session, header_stamp,
+                                    run_core_pipeline, session_accel_range, session_readings)
+from wimu_ros.core.simulate import simulate_session
+
+
+@pytest.fixture(scope='module')
+def gyro_session():
+    return simulate_session('free', duration=3.0, rate_hz=20.0, gyro=True, seed=3)
+
+
+def node_rule(readings, method: str, rate_hz: float, definition: str):
+    """The orientation and joint_angles nodes' callbacks, one sample at a time."""
+    methods = {name: make_method(method) for name in ('upper_arm', 'forearm')}
+    dts = {name: DtRule(rate_hz) for name in methods}
+    latest = {'upper_arm': None, 'forearm': None}
+    t, out = [], []
+    for r in readings:
+        stamp = header_stamp(r.stamp)
+        res = methods[r.sensor].update(r.accel, r.mag, r.gyro, dts[r.sensor](stamp))
+        if definition == 'paper':
+            latest[r.sensor] = np.array([res.pitch, res.yaw, res.roll])
+        elif res.valid:
+            latest[r.sensor] = Rotation.from_quat(res.quat).as_matrix()
+        else:
+            continue
+        if latest['upper_arm'] is None or latest['forearm'] is None:
+            continue
+        fn = arm.paper_joint_angles if definition == 'paper' else arm.joint_angles
+        out.append(fn(latest['upper_arm'], latest['forearm']))
+        t.append(stamp)
+    return np.array(t), np.array(out).reshape(-1, 5)
+
+
+@pytest.mark.parametrize('method', ['paper', 'ecompass', 'fused'])
+def test_batch_pipeline_equals_the_nodes_one_sample_at_a_time(gyro_session, method):
+    readings = session_readings(gyro_session)
+    series = run_core_pipeline(gyro_session, method)
+    t, angles = node_rule(readings, method, 20.0, 'paper' if method == 'paper' else 'exact')
+    np.testing.assert_array_equal(series.t, t)
+    np.testing.assert_allclose(series.angles, angles, rtol=0, atol=1e-12)
+
+
+def test_one_output_per_sample_of_either_sensor_once_both_are_heard(gyro_session):
+    n = len(gyro_session.t)
+    series = run_core_pipeline(gyro_session, 'ecompass')
+    # sensor 1 is framed first: its very first sample has no forearm yet
+    assert len(series.t) == 2 * n - 1
+    assert list(series.trigger[:3]) == ['forearm', 'upper_arm', 'forearm']
+    np.testing.assert_allclose(series.t[0::2], gyro_session.t, atol=1e-9)
+    np.testing.assert_allclose(series.t[1::2], gyro_session.t[1:], atol=1e-9)
+    assert series.names == arm.joint_names('right')
+
+
+def test_max_skew_keeps_only_outputs_of_simultaneous_samples(gyro_session):
+    series = run_core_pipeline(gyro_session, 'ecompass', max_skew=0.025)
+    assert len(series.t) == len(gyro_session.t)
+    assert set(series.trigger) == {'forearm'}
+    np.testing.assert_allclose(series.t, gyro_session.t, atol=1e-9)
+
+
+def test_fused_without_gyro_packets_is_the_ecompass_fallback():
+    s = simulate_session('flexion', duration=2.0, rate_hz=20.0, gyro=False, seed=4)
+    fused, ecompass = run_core_pipeline(s, 'fused'), run_core_pipeline(s, 'ecompass')
+    np.testing.assert_array_equal(fused.angles, ecompass.angles)
+
+
+def test_samples_without_valid_orientation_do_not_trigger_exact_joint_angles(gyro_session):
+    readings = session_readings(gyro_session)
+    # the first 4 upper-arm samples lose their magnetometer: ecompass is not valid
+    # until the 5-sample mean holds one mag sample, i.e. from the 5th upper sample on
+    upper = [k for k, r in enumerate(readings) if r.sensor == 'upper_arm']
+    broken = list(readings)
+    for k in upper[:4]:
+        broken[k] = dataclasses.replace(broken[k], mag=None)
+    series = run_core_pipeline(broken, 'ecompass', rate_hz=20.0)
+    n = len(gyro_session.t)
+    # from the 5th sample on, both sensors trigger (the forearm was heard already)
+    assert len(series.t) == 2 * (n - 4)
+    assert list(series.trigger[:2]) == ['upper_arm', 'forearm']
+    np.testing.assert_allclose(series.t[:2], gyro_session.t[4], atol=1e-9)
+    # the paper definition uses every sample's rpy, valid or not
+    assert len(run_core_pipeline(broken, 'paper', rate_hz=20.0).t) == 2 * n - 1
+
+
+def test_exact_truth_scores_zero_and_a_known_offset_scores_it(gyro_session):
+    names = gyro_session.joint_names
+    perfect = JointSeries(gyro_session.t, gyro_session.angles, np.array(['forearm'] * len(gyro_session.t)), names)
+    ev = evaluate_session(perfect, gyro_session)
+    np.testing.assert_allclose([d.stats.rmse for d in ev.dofs], 0.0, atol=1e-12)
+    shifted = JointSeries(perfect.t, perfect.angles + np.radians([1, 0, 0, 0, 2]), perfect.trigger, names)
+    ev = evaluate_session(shifted, gyro_session, skip=1.0)
+    np.testing.assert_allclose([np.degrees(d.stats.rmse) for d in ev.dofs], [1, 0, 0, 0, 2], atol=1e-9)
+    assert ev.dofs[0].stats.count == len(gyro_session.t) - 20
+
+
+def test_accel_range_follows_the_simulated_sensors():
+    assert session_accel_range(simulate_session('static', duration=0.1, speed='slow')) == '1.5g'
+    fast = simulate_session('flexion', duration=0.5, speed='fast', seed=2)
+    assert session_accel_range(fast) == '6g'
+    # read with the wrong range the gravity vector is 4x too short: at rest |accel| = G0 / 4
+    r = session_readings(fast, accel_range='1.5g')[0]
+    assert np.linalg.norm(r.accel) == pytest.approx(9.80665 * 25 / 101, rel=0.02)
+
+
+def test_header_stamp_is_whole_nanoseconds():
+    assert header_stamp(12.3456789014) == pytest.approx(12.345678901, abs=1e-12)
+    assert header_stamp(0.05) == pytest.approx(0.05, abs=1e-15)
+
+
+def test_bad_input_names_the_sensor_or_parameter(gyro_session):
+    readings = session_readings(gyro_session)
+    with pytest.raises(PipelineError, match="no sample of sensor 'wrist'.*forearm, upper_arm"):
+        run_core_pipeline(readings, 'ecompass', rate_hz=20.0, elbow_sensor='wrist')
+    with pytest.raises(PipelineError, match='rate_hz is required'):
+        run_core_pipeline(readings, 'ecompass')
+    with pytest.raises(PipelineError, match="method must be one of.*'kalman'"):
+        run_core_pipeline(gyro_session, 'kalman')
+    with pytest.raises(PipelineError, match="definition must be one of"):
+        run_core_pipeline(gyro_session, 'paper', definition='dh')
+    with pytest.raises(PipelineError, match="both 'forearm'"):
+        run_core_pipeline(readings, 'paper', rate_hz=20.0, shoulder_sensor='forearm')

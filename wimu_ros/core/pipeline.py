@@ -1,0 +1,241 @@
+"""The live pipeline as one pure function: bytes -> readings -> orientations -> joints (no rclpy).
+
+``run_core_pipeline`` computes, offline, what the ``lab`` process (driver +
+orientation + joint_angles nodes) publishes for the same bytes, with the nodes'
+rules:
+
+- driver: ``DriverCore`` (packet-number stamps by default), header stamps in
+  whole nanoseconds as the driver writes them;
+- orientation: one method instance per sensor, fed that sensor's samples in
+  order, ``dt`` from the stamps by ``pairing.DtRule`` (gyro None for 0x80
+  packets, so ``fused`` falls back to ``ecompass``);
+- joint angles: one output on every orientation sample of either the shoulder
+  or the elbow sensor, once both have been heard, with the newest sample of
+  the other, stamped with the triggering sample's stamp. ``paper`` joint
+  angles use the paper's (pitch, yaw, roll) of every sample; ``exact`` and
+  ``isb`` use the rotations and skip samples whose orientation is not valid.
+
+Orientation and joint angles are computed with the methods' ``batch`` twins,
+which give the same numbers as the nodes' one-at-a-time ``update`` calls.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Callable, Iterable, Mapping, Optional, Sequence, Union
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from . import arm, shimmer
+from .calibration import shimmer_default
+from .driver_core import DriverCore, Reading
+from .evaluate import Evaluation, evaluate_joints
+from .layout import PacketDecoder
+from .orientation import METHODS, make_method
+from .pairing import DtRule
+from .simulate import Session
+
+DEFINITIONS = ('auto', 'paper', 'exact', 'isb')
+DEFAULT_SENSORS = {1: 'upper_arm', 2: 'forearm'}
+
+
+class PipelineError(ValueError):
+    """Input the pipeline cannot run on (names the sensor or parameter)."""
+
+
+@dataclass(frozen=True)
+class JointSeries:
+    """What ``/arm/joint_states`` would carry: stamps (m,) s, angles (m, 5) rad.
+
+    ``trigger`` (m,) is the sensor name whose sample produced each output.
+    """
+
+    t: np.ndarray
+    angles: np.ndarray
+    trigger: np.ndarray
+    names: list[str]
+
+    def as_series(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """{joint name: (stamps, values)} for ``evaluate.evaluate_joints``."""
+        return {name: (self.t, self.angles[:, k]) for k, name in enumerate(self.names)}
+
+
+@dataclass(frozen=True)
+class SensorTrack:
+    """One sensor's orientation outputs in arrival order."""
+
+    index: np.ndarray       # (n,) positions of its samples in the reading stream
+    stamp: np.ndarray       # (n,) s, whole nanoseconds
+    quat: np.ndarray        # (n, 4) x, y, z, w sensor -> ENU
+    rpy: np.ndarray         # (n, 3) paper (pitch, yaw, roll)
+    valid: np.ndarray       # (n,) bool
+
+
+def resolve_definition(definition: str, method: str) -> str:
+    """``auto`` -> ``paper`` for the paper method, else ``exact`` (as the joint_angles node)."""
+    if definition not in DEFINITIONS:
+        raise PipelineError(f'definition must be one of {", ".join(DEFINITIONS)}, got {definition!r}')
+    if method not in METHODS:
+        raise PipelineError(f'method must be one of {", ".join(METHODS)}, got {method!r}')
+    if definition == 'auto':
+        return 'paper' if method == 'paper' else 'exact'
+    return definition
+
+
+def header_stamp(stamp: float) -> float:
+    """A driver stamp as the header carries it (sec + rounded nanosec), in seconds."""
+    sec = int(np.floor(stamp))
+    return (sec * 1_000_000_000 + int(round((stamp - sec) * 1e9))) * 1e-9
+
+
+def session_accel_range(session: Session) -> str:
+    """The Shimmer2r accelerometer range ('1.5g' or '6g') all the session's sensors use."""
+    ranges = set()
+    for s in session.sensors:
+        if s.accel_model is shimmer.ACCEL_6G:
+            ranges.add('6g')
+        elif s.accel_model is shimmer.ACCEL_1_5G:
+            ranges.add('1.5g')
+        else:
+            raise PipelineError(f'sensor {s.node_id}: accelerometer model is neither the 1.5 g nor the 6 g default')
+    if len(ranges) != 1:
+        raise PipelineError(f'sensors use different accelerometer ranges: {sorted(ranges)}')
+    return ranges.pop()
+
+
+def session_readings(session: Session, sensors: Optional[Mapping[int, str]] = None,
+                     stamp_source: str = 'packet', accel_range: Optional[str] = None,
+                     calibrations: Union[dict[int, Any], Callable[[int], Any], None] = None) -> list[Reading]:
+    """Every wire item of ``session`` through a ``DriverCore``, received at its time.
+
+    Default sensor names: the session's own (``upper_arm``, ``forearm``, ...);
+    calibration: the Shimmer2r default for the session's accelerometer range.
+    """
+    names = {s.node_id: s.name for s in session.sensors} if sensors is None else dict(sensors)
+    rng = session_accel_range(session) if accel_range is None else accel_range
+    cals = calibrations if calibrations is not None else (lambda nid: shimmer_default(rng, node_id=nid))
+    core = DriverCore(PacketDecoder.from_config(), names, session.rate_hz, calibrations=cals,
+                      stamp_source=stamp_source, start_time=float(session.t[0]) if len(session.t) else 0.0)
+    out: list[Reading] = []
+    for t, data in session.frames_bytes():
+        out += core.feed(data, t)
+    return out
+
+
+def _rows(readings: Sequence[Reading], attr: str) -> Optional[np.ndarray]:
+    """(n, 3) of one field; None when no sample has it, NaN rows where some lack it."""
+    values = [getattr(r, attr) for r in readings]
+    if all(v is None for v in values):
+        return None
+    return np.array([np.full(3, np.nan) if v is None else np.asarray(v, dtype=float) for v in values])
+
+
+def orient_sensor(readings: Sequence[Reading], index: np.ndarray, method: str, rate_hz: float,
+                  history_size: int = 5, magnetic_inclination_deg: float = 41.0) -> SensorTrack:
+    """One sensor's samples (in order) through a fresh orientation method, dt by ``DtRule``."""
+    stamps = np.array([header_stamp(r.stamp) for r in readings], dtype=float)
+    rule = DtRule(rate_hz)
+    dt = np.array([rule(s) for s in stamps], dtype=float)
+    est = make_method(method, history_size=history_size, magnetic_inclination_deg=magnetic_inclination_deg)
+    accel = _rows(readings, 'accel')
+    if accel is None:
+        accel = np.full((len(readings), 3), np.nan)
+    out = est.batch(accel, _rows(readings, 'mag'), _rows(readings, 'gyro'), dt)
+    rpy = np.stack([out['pitch'], out['yaw'], out['roll']], axis=-1)
+    return SensorTrack(np.asarray(index), stamps, np.asarray(out['quat']), rpy, np.asarray(out['valid'], dtype=bool))
+
+
+def _latest(positions: np.ndarray, n: int) -> np.ndarray:
+    """(n,): for each stream position, the index into ``positions`` of the newest one at or before it (-1: none)."""
+    mark = np.full(n, -1)
+    mark[positions] = np.arange(len(positions))
+    return np.maximum.accumulate(mark) if n else mark
+
+
+def combine_joints(upper: SensorTrack, forearm: SensorTrack, definition: str, n_stream: int,
+                   upper_name: str, forearm_name: str, side: str = 'right',
+                   max_skew: Optional[float] = None) -> JointSeries:
+    """The joint_angles node's rule on two sensors' outputs (see module docstring).
+
+    ``max_skew`` (s): also leave out outputs whose two samples' stamps differ by
+    more than this (None: the node's rule, every output).
+    """
+    use_valid = definition != 'paper'
+    u_keep = upper.valid if use_valid else np.ones(len(upper.index), bool)
+    f_keep = forearm.valid if use_valid else np.ones(len(forearm.index), bool)
+    u_pos, f_pos = upper.index[u_keep], forearm.index[f_keep]
+    u_sel, f_sel = np.flatnonzero(u_keep), np.flatnonzero(f_keep)
+    events = np.union1d(u_pos, f_pos)  # stream positions that update the node, in order
+    lu = _latest(u_pos, n_stream)[events]
+    lf = _latest(f_pos, n_stream)[events]
+    ready = (lu >= 0) & (lf >= 0)
+    events, iu, jf = events[ready], u_sel[lu[ready]], f_sel[lf[ready]]
+    from_upper = np.isin(events, u_pos)
+    # stamp of the triggering sample
+    stamp_u = np.full(n_stream, np.nan)
+    stamp_u[upper.index] = upper.stamp
+    stamp_f = np.full(n_stream, np.nan)
+    stamp_f[forearm.index] = forearm.stamp
+    t = np.where(from_upper, stamp_u[events], stamp_f[events])
+    if max_skew is not None:
+        close = np.abs(upper.stamp[iu] - forearm.stamp[jf]) <= max_skew
+        events, iu, jf, from_upper, t = events[close], iu[close], jf[close], from_upper[close], t[close]
+    if definition == 'paper':
+        angles = arm.paper_joint_angles(upper.rpy[iu], forearm.rpy[jf])
+    else:
+        Ru = Rotation.from_quat(upper.quat[iu]).as_matrix() if len(iu) else np.zeros((0, 3, 3))
+        Rf = Rotation.from_quat(forearm.quat[jf]).as_matrix() if len(jf) else np.zeros((0, 3, 3))
+        fn = arm.isb_joint_angles if definition == 'isb' else arm.joint_angles
+        angles = fn(Ru, Rf).reshape(-1, 5)
+    trigger = np.where(from_upper, upper_name, forearm_name)
+    return JointSeries(t, np.asarray(angles).reshape(-1, 5), trigger, arm.joint_names(side))
+
+
+def run_core_pipeline(source: Union[Session, Iterable[Reading]], method: str, rate_hz: Optional[float] = None,
+                      history_size: int = 5, magnetic_inclination_deg: float = 41.0,
+                      shoulder_sensor: str = 'upper_arm', elbow_sensor: str = 'forearm',
+                      definition: str = 'auto', side: str = 'right', max_skew: Optional[float] = None,
+                      **reading_kw) -> JointSeries:
+    """Joint angles the live nodes would publish for a simulated session or driver readings.
+
+    ``source``: a ``simulate.Session`` (its bytes go through ``session_readings``,
+    extra keywords go there) or ``DriverCore`` readings in arrival order.
+    ``rate_hz``: the nodes' nominal rate (default: the session's; required for readings).
+    ``max_skew``: see ``combine_joints``.
+    """
+    defn = resolve_definition(definition, method)
+    if isinstance(source, Session):
+        readings = session_readings(source, **reading_kw)
+        rate = source.rate_hz if rate_hz is None else rate_hz
+    else:
+        if reading_kw:
+            raise PipelineError(f'unknown parameters for readings: {sorted(reading_kw)}')
+        readings = list(source)
+        if rate_hz is None:
+            raise PipelineError('rate_hz is required when the source is a list of readings')
+        rate = rate_hz
+    if not rate > 0:
+        raise PipelineError(f'rate_hz must be positive, got {rate!r}')
+    if shoulder_sensor == elbow_sensor:
+        raise PipelineError(f'shoulder and elbow sensor are both {shoulder_sensor!r}')
+    tracks = {}
+    for name in (shoulder_sensor, elbow_sensor):
+        idx = np.array([k for k, r in enumerate(readings) if r.sensor == name], dtype=int)
+        if idx.size == 0:
+            heard = sorted({r.sensor for r in readings})
+            raise PipelineError(f'no sample of sensor {name!r} (heard: {", ".join(heard) or "none"})')
+        tracks[name] = orient_sensor([readings[k] for k in idx], idx, method, rate,
+                                     history_size, magnetic_inclination_deg)
+    return combine_joints(tracks[shoulder_sensor], tracks[elbow_sensor], defn, len(readings),
+                          shoulder_sensor, elbow_sensor, side, max_skew)
+
+
+def evaluate_session(series: JointSeries, session: Session, skip: float = 0.0) -> Evaluation:
+    """Table II of ``series`` against the session's truth (interpolated at the estimate stamps).
+
+    ``skip``: leave out estimates in the first ``skip`` seconds (filter start-up).
+    """
+    keep = series.t >= (float(session.t[0]) + skip if len(session.t) else skip)
+    est = {name: (series.t[keep], series.angles[keep, k]) for k, name in enumerate(series.names)}
+    ref = {name: (session.t, session.angles[:, k]) for k, name in enumerate(session.joint_names)}
+    return evaluate_joints(est, ref)
