@@ -85,7 +85,7 @@ def resolve_definition(definition: str, method: str) -> str:
 def header_stamp(stamp: float) -> float:
     """A driver stamp as the header carries it (sec + rounded nanosec), in seconds."""
     sec = int(np.floor(stamp))
-    return (sec * 1_000_000_000 + int(round((stamp - sec) * 1e9))) * 1e-9
+    return sec + int(round((stamp - sec) * 1e9)) / 1e9
 
 
 def session_accel_range(session: Session) -> str:
@@ -235,7 +235,8 @@ def evaluate_session(series: JointSeries, session: Session, skip: float = 0.0) -
 
     ``skip``: leave out estimates in the first ``skip`` seconds (filter start-up).
     """
-    keep = series.t >= (float(session.t[0]) + skip if len(session.t) else skip)
+    start = float(session.t[0]) if len(session.t) else 0.0
+    keep = series.t >= start + skip - 0.5e-9  # stamps are whole nanoseconds
     est = {name: (series.t[keep], series.angles[keep, k]) for k, name in enumerate(series.names)}
     ref = {name: (session.t, session.angles[:, k]) for k, name in enumerate(session.joint_names)}
     return evaluate_joints(est, ref)
