@@ -4,7 +4,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from wimu_ros.core import shimmer
 from wimu_ros.core.driver_core import DriverCore
 from wimu_ros.core.framing import encode_am, encode_frame, frame_am
 from wimu_ros.core.health import OK, STALE, WARN

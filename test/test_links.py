@@ -151,7 +151,7 @@ def test_missing_port_named_once_then_retried(tmp_path):
     try:
         assert wait_for(lambda: link.failures >= 3)
         errors = [m for lv, m in col.logs if lv == 'error']
-        assert errors == [f'serial port {path}: cannot open (serial port {path} does not exist); '
+        assert errors == [f'serial port {path}: cannot open (does not exist); '
                           'retrying with backoff']
         pty = Pty(path)
         assert wait_for(lambda: link.connected)

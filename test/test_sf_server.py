@@ -14,8 +14,7 @@ from pathlib import Path
 import pytest
 
 from wimu_ros.core.driver_core import DriverCore
-from wimu_ros.core.framing import (Deframer, SF_HANDSHAKE, SfDecoder, encode_am, frame_am, parse_am,
-                                   sf_encode)
+from wimu_ros.core.framing import Deframer, SF_HANDSHAKE, encode_am, frame_am, parse_am, sf_encode
 from wimu_ros.core.layout import PacketDecoder
 from wimu_ros.core.types import AmPacket
 from wimu_ros.links.sf import SfLink
@@ -175,7 +174,7 @@ def test_chained_servers_sf_upstream(pty_pair):
         first.stop()
 
 
-def test_wimu_sf_server_command(pty_pair, tmp_path):
+def test_wimu_sf_server_command(pty_pair):
     master, port = pty_pair
     env = dict(os.environ, PYTHONPATH=str(REPO), PYTHONUNBUFFERED='1')
     proc = subprocess.Popen([sys.executable, '-m', 'wimu_ros.cli', 'sf-server', '--port', port,

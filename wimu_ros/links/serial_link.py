@@ -30,7 +30,7 @@ class SerialLink(ReconnectingReader):
 
     def _open(self) -> None:
         if not os.path.exists(self.port):
-            raise FileNotFoundError(2, f'serial port {self.port} does not exist')
+            raise FileNotFoundError(2, 'does not exist')
         try:
             self._serial = serial.Serial(self.port, self.baud, timeout=self.read_timeout)
         except serial.SerialException as exc:
