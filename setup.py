@@ -12,6 +12,7 @@ NODES = {
     'joint_angles': 'wimu_ros.nodes.joint_angles:main',
     'lab': 'wimu_ros.nodes.lab:main',
     'calibrate': 'wimu_ros.nodes.calibrate:main',
+    'simulator': 'wimu_ros.nodes.simulator:main',
 }
 
 # `ros2 run wimu_ros driver` runs lib/wimu_ros/driver (colcon, setup.cfg's

@@ -62,14 +62,16 @@ class Pipeline:
     """The four processes of the demo (and of the end-to-end tests)."""
 
     def __init__(self, env: dict, workdir: Path, method='ecompass', protocol='cycle', speed='slow',
-                 rate=20.0, side='right', duration=0.0, seed=1, extra_driver=None, log_dir=None):
+                 rate=20.0, side='right', duration=0.0, seed=1, extra_driver=None, log_dir=None,
+                 time_scale=1.0):
         self.env, self.workdir = env, workdir
         self.port_file = workdir / 'port'
         self.log_dir = Path(log_dir or workdir)
         self.specs = {
             'simulator': ('wimu_ros.nodes.simulator', dict(
                 protocol=protocol, speed=speed, rate_hz=float(rate), side=side, seed=seed,
-                duration=float(duration), gyro=(method == 'fused'), port_file=str(self.port_file))),
+                duration=float(duration), gyro=(method == 'fused'), port_file=str(self.port_file),
+                **({'time_scale': float(time_scale)} if time_scale != 1.0 else {}))),
             'driver': ('wimu_ros.nodes.driver', dict(
                 source='serial', rate_hz=float(rate), **(extra_driver or {}))),
             'orientation': ('wimu_ros.nodes.orientation', dict(method=method, rate_hz=float(rate))),

@@ -39,6 +39,8 @@ PARAMS = [
     Param('magnetic_inclination_deg', 41.0, 'inclination of the simulated earth field, deg',
           check=lambda v: -90 <= float(v) <= 90, allowed='-90..90'),
     Param('port_file', '', 'file to write the pty path to (empty: only log it)'),
+    Param('time_scale', 1.0, 'play the session this many times faster than real time (tests)',
+          check=positive, allowed='> 0'),
 ]
 
 
@@ -48,7 +50,8 @@ class SimulatorNode(Node):
         cfg = declare_all(self, PARAMS)
         self.names = simulate.joint_names(cfg['side'])
         self.pub = self.create_publisher(JointState, '/reference/joint_states', QOS)
-        self.pty = PtySimulator(self._ticks(cfg), realtime=True, on_write=self._publish)
+        self.pty = PtySimulator(self._ticks(cfg), realtime=True, speed=float(cfg['time_scale']),
+                                on_write=self._publish)
         self.get_logger().info(f'simulated base station on {self.pty.port} '
                                f"({cfg['protocol']}, {cfg['speed']}, {cfg['rate_hz']} Hz, "
                                f"{cfg['sensors']} sensors, gyro {cfg['gyro']})")

@@ -1,0 +1,106 @@
+"""End to end: simulator -> pty -> driver -> orientation -> joint_angles, each its
+own process over DDS (localhost discovery, a domain id of its own), the five
+slow protocols in turn at 20 Hz, joint angles against the simulator's truth.
+
+The simulator runs the session 4x faster than real time (same samples, same
+motion per sample: the paper and ecompass methods average over samples, not
+seconds, so their accuracy does not change).
+"""
+import math
+import re
+import time
+
+import numpy as np
+import pytest
+
+from wimu_ros.commands.demo import Pipeline
+from wimu_ros.core import evaluate
+
+TIME_SCALE = 4.0
+SESSION_S = 140.0      # the `cycle` protocol: five slow sweeps in turn
+
+
+def run_pipeline(tmp_path, method, env):
+    import rclpy
+    from sensor_msgs.msg import JointState
+
+    pipe = Pipeline(env, tmp_path, method=method, protocol='cycle', rate=20.0,
+                    duration=SESSION_S, time_scale=TIME_SCALE)
+    from sensor_msgs.msg import Imu
+
+    est, ref, raw = [], [], []
+    rclpy.init()
+    node = rclpy.create_node('e2e_check')
+    node.create_subscription(JointState, '/arm/joint_states', est.append, 500)
+    node.create_subscription(JointState, '/reference/joint_states', ref.append, 500)
+    for sensor in ('upper_arm', 'forearm'):
+        node.create_subscription(Imu, f'/wimu/{sensor}/imu/data_raw', raw.append, 500)
+    try:
+        pipe.start()
+        deadline = time.monotonic() + SESSION_S / TIME_SCALE + 60
+        sim = pipe.procs['simulator']
+        while time.monotonic() < deadline:
+            rclpy.spin_once(node, timeout_sec=0.05)
+            if sim.poll() is not None:
+                break
+        end = time.monotonic() + 2.0
+        while time.monotonic() < end:
+            rclpy.spin_once(node, timeout_sec=0.05)
+        dead = [n for n in pipe.dead() if n != 'simulator']
+    finally:
+        codes = pipe.stop()
+        node.destroy_node()
+        rclpy.shutdown()
+    assert not dead, {n: pipe.log(n)[-1500:] for n in dead}
+    assert codes['simulator'] == 0, pipe.log('simulator')[-1500:]
+    return est, ref, raw, pipe
+
+
+def series(msgs):
+    names = list(msgs[0].name)
+    t = np.array([m.header.stamp.sec + m.header.stamp.nanosec * 1e-9 for m in msgs])
+    pos = np.array([m.position for m in msgs])
+    return names, {n: (t, pos[:, k]) for k, n in enumerate(names)}
+
+
+def table(ev) -> str:
+    return '\n'.join(f'  {d.name:28s} mean {math.degrees(d.stats.mean):7.2f}  '
+                     f'std {math.degrees(d.stats.std):6.2f}  rmse {math.degrees(d.stats.rmse):6.2f} deg'
+                     for d in ev.dofs)
+
+
+@pytest.mark.parametrize('method', ['ecompass', 'paper'])
+def test_five_protocols_live_over_dds(tmp_path, ros_env, method):
+    est, ref, raw, pipe = run_pipeline(tmp_path, method, ros_env)
+    samples = int(SESSION_S * 20)
+    stamp = lambda m: m.header.stamp.sec + m.header.stamp.nanosec * 1e-9  # noqa: E731
+    # the driver got (nearly) every frame; the first ones may go before it opened the port
+    received = [int(x) for x in re.findall(r'(\d+) packets, \d+ samples', pipe.log('driver'))]
+    assert len(received) == 2 and min(received) >= samples - 100, pipe.log('driver')[-1500:]
+    # the truth arrives without gaps once discovered (80 messages per wall second)
+    ts = np.array([stamp(m) for m in ref])
+    assert len(ref) <= samples and len(ref) >= (ts[-1] - ts[0]) * 20 * TIME_SCALE - 2, len(ref)
+    # once the graph is connected, every driver sample makes one joint state:
+    # count both from the first joint state's stamp on
+    t0 = stamp(est[0])
+    raw_after = sum(stamp(m) >= t0 for m in raw)
+    assert abs(len(est) - raw_after) <= 2, (len(est), raw_after, len(raw))
+    assert len(est) >= 2 * samples - 800, (len(est), received)
+    names, est_s = series(est)
+    assert names == ['right_shoulder_elevation', 'right_shoulder_direction', 'right_shoulder_rotation',
+                     'right_elbow_flexion', 'right_forearm_rotation']
+    assert all(np.isfinite(m.position).all() for m in est)
+    _, ref_s = series(ref)
+    ev = evaluate.evaluate_joints(est_s, ref_s, max_gap=0.5)
+    print(f'\nmethod {method}, simulated slow protocols at 20 Hz (live, DDS):\n{table(ev)}')
+    print(f'  {len(est)} joint states from {raw_after} driver samples; driver received {received}')
+    rmse = {d.name: math.degrees(d.stats.rmse) for d in ev.dofs}
+    assert all(d.stats.count > len(est) - 50 for d in ev.dofs)
+    if method == 'ecompass':
+        for name, value in rmse.items():
+            assert value < 2.0, (name, value)
+    else:
+        # measured: elevation (pitch = acos(g_x) of the unnormalised mean) is close,
+        # the elbow angles built from roll and yaw are tens of degrees off
+        assert rmse['right_shoulder_elevation'] < 5.0
+        assert rmse['right_forearm_rotation'] > 10.0
