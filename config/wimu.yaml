@@ -55,3 +55,6 @@ wimu_joint_angles:
     # auto (paper for method paper, else exact) | paper | exact | isb
     definition: auto
     namespace: /wimu
+    # 0: update on every packet with the other sensor's latest sample (the paper);
+    # > 0: only when the two samples are at most this many seconds apart
+    max_skew: 0.0

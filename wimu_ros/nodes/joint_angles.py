@@ -21,6 +21,7 @@ from sensor_msgs.msg import Imu, JointState
 
 from wimu_ros.core import arm
 from wimu_ros.core import orientation as core_orientation
+from wimu_ros.core.pipeline import resolve_definition
 from wimu_ros.nodes.params import Param, declare_all
 
 QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
@@ -37,13 +38,10 @@ PARAMS = [
     Param('definition', 'auto', 'joint angle definitions', choices=DEFINITIONS),
     Param('namespace', '/wimu', 'where the sensors publish (<namespace>/<sensor>/...)',
           check=lambda v: str(v).startswith('/'), allowed="a namespace starting with '/'"),
+    Param('max_skew', 0.0, 'publish only when the two samples are at most this far apart (s); '
+          '0 = on every update with the other sensor\'s latest sample (the paper)',
+          check=lambda v: float(v) >= 0.0, allowed='>= 0.0'),
 ]
-
-
-def resolve_definition(definition: str, method: str) -> str:
-    if definition == 'auto':
-        return 'paper' if method == 'paper' else 'exact'
-    return definition
 
 
 class JointAnglesNode(Node):
@@ -53,6 +51,8 @@ class JointAnglesNode(Node):
         self.definition = resolve_definition(cfg['definition'], cfg['method'])
         self.names = arm.joint_names(cfg['side'])
         self.latest = {'upper': None, 'forearm': None}
+        self.stamps = {'upper': None, 'forearm': None}
+        self.max_skew = float(cfg['max_skew'])
         self.pub = self.create_publisher(JointState, '/arm/joint_states', QOS)
         ns = cfg['namespace'].rstrip('/')
         for role, sensor in (('upper', cfg['shoulder_sensor']), ('forearm', cfg['elbow_sensor'])):
@@ -68,6 +68,7 @@ class JointAnglesNode(Node):
 
     def on_rpy(self, role: str, msg: Vector3Stamped) -> None:
         self.latest[role] = np.array([msg.vector.x, msg.vector.y, msg.vector.z])
+        self.stamps[role] = msg.header.stamp
         self.update(msg.header)
 
     def on_imu(self, role: str, msg: Imu) -> None:
@@ -75,12 +76,18 @@ class JointAnglesNode(Node):
             return  # no orientation in this sample
         o = msg.orientation
         self.latest[role] = Rotation.from_quat([o.x, o.y, o.z, o.w]).as_matrix()
+        self.stamps[role] = msg.header.stamp
         self.update(msg.header)
 
     def update(self, header) -> None:
         up, fo = self.latest['upper'], self.latest['forearm']
         if up is None or fo is None:
             return
+        if self.max_skew > 0.0:
+            su, sf = self.stamps['upper'], self.stamps['forearm']
+            skew = abs((su.sec - sf.sec) + (su.nanosec - sf.nanosec) * 1e-9)
+            if skew > self.max_skew:
+                return
         if self.definition == 'paper':
             angles = arm.paper_joint_angles(up, fo)
         elif self.definition == 'isb':
