@@ -1,0 +1,208 @@
+#!/usr/bin/env python3
+"""Offline throughput: ``wimu process`` on a long session, and each orientation method alone.
+
+1. ``wimu process`` (a child process, as a user runs it) on a simulated
+   2-sensor 20 Hz bag of ``--minutes`` (60; quick 2): samples per second
+   (both sensors' samples) and seconds per hour of such a recording, start-up
+   included. Peak RSS of the same run is reported by ``memory``.
+2. Orientation alone, side by side on the same data (a simulated 2-sensor
+   20 Hz session with gyroscope, counts -> SI by the Shimmer2r defaults,
+   ``--orientation-minutes``): the core's ``paper``, ``ecompass`` and
+   ``fused`` as ``batch`` (what ``wimu process`` calls) and as per-sample
+   ``update`` (what the live node calls); ``ahrs.filters.FQA`` and ``TRIAD``
+   (accel + mag), ``ahrs.filters.Madgwick`` (MARG) and ``vqf``'s
+   ``VQF.updateBatch`` and ``offlineVQF``.
+
+Goal (reported, not asserted): ``wimu process`` at least one hour of 2-sensor
+recording per second. When missed, ``wimu process`` is run again under
+cProfile on a shorter session and the top functions are reported.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pstats
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Callable, Optional
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parent.parent
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+import memory  # noqa: E402  (benchmarks/memory.py)
+
+SAMPLES_PER_HOUR = memory.SENSORS * memory.RATE * 3600.0
+GOAL_HOURS_PER_S = 1.0
+
+
+def sensor_data(minutes: float) -> list[dict[str, np.ndarray]]:
+    """Per sensor: accel (m/s^2), mag (T), gyro (rad/s) of a simulated 2-sensor session."""
+    from wimu_ros.core.calibration import shimmer_default
+    from wimu_ros.core.simulate import simulate_session
+
+    s = simulate_session('free', minutes * 60.0, memory.RATE, memory.SENSORS, gyro=True, seed=5)
+    out = []
+    for nid, r in sorted(s.raw.items()):
+        cal = shimmer_default(node_id=nid)
+        out.append({'accel': cal.accel_si(r.accel.astype(float)), 'mag': cal.mag_si(r.mag.astype(float)),
+                    'gyro': cal.gyro_si(r.gyro.astype(float))})
+    return out
+
+
+def _method_runners(dt: float) -> dict[str, tuple[str, Callable[[dict], object]]]:
+    """name -> (description, function of one sensor's data)."""
+    import vqf
+    from ahrs.filters import FQA, TRIAD, Madgwick
+
+    from wimu_ros.core.orientation import make_method
+
+    def core_batch(name: str) -> Callable[[dict], object]:
+        return lambda d: make_method(name).batch(d['accel'], d['mag'], d['gyro'], dt)
+
+    def core_update(name: str) -> Callable[[dict], object]:
+        def run(d: dict) -> None:
+            m = make_method(name)
+            for a, mg, g in zip(d['accel'], d['mag'], d['gyro']):
+                m.update(a, mg, g, dt)
+        return run
+
+    ut = 1e6  # ahrs examples use microtesla; only the direction matters to these methods
+    return {
+        'paper_batch': ('core paper, batch', core_batch('paper')),
+        'ecompass_batch': ('core ecompass, batch', core_batch('ecompass')),
+        'fused_batch': ('core fused (VQF), batch', core_batch('fused')),
+        'paper_update': ('core paper, update per sample', core_update('paper')),
+        'ecompass_update': ('core ecompass, update per sample', core_update('ecompass')),
+        'fused_update': ('core fused, update per sample', core_update('fused')),
+        'ahrs_fqa': ('ahrs FQA (accel + mag)', lambda d: FQA(acc=d['accel'], mag=d['mag'] * ut)),
+        'ahrs_triad': ('ahrs TRIAD (accel + mag)', lambda d: TRIAD(
+            w1=d['accel'], w2=d['mag'] * ut, frame='ENU', representation='quaternion')),
+        'ahrs_madgwick': ('ahrs Madgwick (MARG)', lambda d: Madgwick(
+            gyr=d['gyro'], acc=d['accel'], mag=d['mag'] * ut, frequency=memory.RATE)),
+        'vqf_batch': ('vqf VQF.updateBatch', lambda d: vqf.VQF(dt).updateBatch(
+            np.ascontiguousarray(d['gyro']), np.ascontiguousarray(d['accel']),
+            np.ascontiguousarray(d['mag'] * ut))),
+        'vqf_offline': ('vqf offlineVQF', lambda d: vqf.offlineVQF(
+            np.ascontiguousarray(d['gyro']), np.ascontiguousarray(d['accel']),
+            np.ascontiguousarray(d['mag'] * ut), dt)),
+    }
+
+
+def orientation_methods(minutes: float) -> dict:
+    """Samples/s of every method on the same two sensors' data."""
+    data = sensor_data(minutes)
+    n = sum(len(d['accel']) for d in data)
+    rows = {}
+    for key, (what, fn) in _method_runners(1.0 / memory.RATE).items():
+        t0 = time.perf_counter()
+        for d in data:
+            fn(d)
+        secs = time.perf_counter() - t0
+        rows[key] = {'what': what, 'samples': n, 'seconds': secs, 'samples_per_s': n / secs,
+                     'seconds_per_hour': SAMPLES_PER_HOUR / (n / secs)}
+    return {'minutes': minutes, 'samples': n, 'methods': rows}
+
+
+def profile_process(bag: Path, workdir: Path, top: int = 12) -> dict:
+    """``wimu process`` under cProfile: the functions with the most own and cumulative time."""
+    out = workdir / 'profiled_out'
+    prof = workdir / 'process.prof'
+    env = dict(os.environ)
+    env['PYTHONPATH'] = str(REPO) + os.pathsep + env.get('PYTHONPATH', '')
+    subprocess.run([sys.executable, '-m', 'cProfile', '-o', str(prof), '-m', 'wimu_ros.cli', 'process',
+                    str(bag), str(out)], env=env, check=True, stdout=subprocess.DEVNULL,
+                   stderr=subprocess.DEVNULL)
+    return summarise_profile(pstats.Stats(str(prof)), top)
+
+
+def summarise_profile(stats: pstats.Stats, top: int) -> dict:
+    """Top functions by own time and, within wimu_ros and rosbags, by cumulative time."""
+    total = stats.total_tt
+    rows = []
+    for (file, line, func), (cc, nc, tt, ct, _) in stats.stats.items():
+        rows.append({'function': f'{func} ({Path(file).name}:{line})', 'file': file, 'calls': nc,
+                     'own_s': tt, 'cumulative_s': ct})
+    own = sorted(rows, key=lambda r: -r['own_s'])[:top]
+    ours = sorted((r for r in rows if 'wimu_ros' in r['file'] or 'rosbags' in r['file']),
+                  key=lambda r: -r['cumulative_s'])[:top]
+    strip = lambda rs: [{k: v for k, v in r.items() if k != 'file'} for r in rs]  # noqa: E731
+    return {'total_s': total, 'by_own_time': strip(own), 'by_cumulative_time': strip(ours)}
+
+
+def run(quick: bool = False, minutes: Optional[float] = None, orientation_minutes: Optional[float] = None,
+        profile: Optional[bool] = None) -> dict:
+    """Both parts; the ``process`` entry is the memory part's input as well."""
+    minutes = minutes or (2.0 if quick else 60.0)
+    orientation_minutes = orientation_minutes or (1.0 if quick else 10.0)
+    with tempfile.TemporaryDirectory(prefix='wimu-bench-offline-') as tmp:
+        folder = Path(tmp)
+        print(f'offline: simulating a {minutes:g} min bag ...', file=sys.stderr, flush=True)
+        proc = memory.run(minutes=minutes, workdir=folder)
+        w = proc['wimu_process']
+        samples = memory.SENSORS * memory.RATE * minutes * 60.0
+        hours_per_s = (minutes / 60.0) / w['seconds'] if w['returncode'] == 0 else 0.0
+        throughput = {'minutes': minutes, 'samples': samples, 'seconds': w['seconds'],
+                      'samples_per_s': samples / w['seconds'] if w['returncode'] == 0 else 0.0,
+                      'seconds_per_hour': 3600.0 / (minutes * 60.0) * w['seconds'],
+                      'hours_per_s': hours_per_s, 'returncode': w['returncode'],
+                      'error': w['stderr'] if w['returncode'] else ''}
+        met = hours_per_s >= GOAL_HOURS_PER_S
+        prof = None
+        if (not met if profile is None else profile) and w['returncode'] == 0:
+            print('offline: profiling wimu process ...', file=sys.stderr, flush=True)
+            short = memory.simulated_bag(folder, min(minutes, 10.0))
+            prof = profile_process(short, folder)
+            prof['minutes'] = min(minutes, 10.0)
+        print('offline: orientation methods ...', file=sys.stderr, flush=True)
+        methods = orientation_methods(orientation_minutes)
+    return {'wimu_process': throughput, 'process_run': proc, 'orientation': methods, 'profile': prof,
+            'goal': {'hours_per_s': GOAL_HOURS_PER_S, 'met': met}}
+
+
+def table(res: dict) -> str:
+    w = res['wimu_process']
+    lines = [f"Offline: wimu process on a {w['minutes']:g} min 2-sensor 20 Hz bag"]
+    if w['returncode']:
+        lines.append(f"  FAILED (exit {w['returncode']}): {w['error'].strip().splitlines()[-1:]}")
+    else:
+        lines.append(f"  {w['seconds']:.1f} s: {w['samples_per_s']:,.0f} samples/s, "
+                     f"{w['seconds_per_hour']:.1f} s per hour of recording "
+                     f"(goal <= 1 s: {'met' if res['goal']['met'] else 'MISSED'})")
+    o = res['orientation']
+    lines += [f"  orientation alone, same data ({o['samples']} samples, 2 sensors x {o['minutes']:g} min):",
+              f"    {'method':<34s} {'samples/s':>12s} {'s per hour':>11s}"]
+    for m in o['methods'].values():
+        lines.append(f"    {m['what']:<34s} {m['samples_per_s']:12,.0f} {m['seconds_per_hour']:11.2f}")
+    p = res.get('profile')
+    if p:
+        lines.append(f"  cProfile of wimu process ({p['minutes']:g} min, {p['total_s']:.1f} s), "
+                     "top own time:")
+        for r in p['by_own_time'][:8]:
+            lines.append(f"    {r['own_s']:6.2f} s {r['calls']:>9d} calls  {r['function']}")
+    return '\n'.join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument('--quick', action='store_true', help='a 2-minute bag, 1 minute of orientation data')
+    p.add_argument('--minutes', type=float, help='bag length for wimu process (default 60)')
+    p.add_argument('--orientation-minutes', type=float, help='data for the methods (default 10)')
+    p.add_argument('--profile', action='store_true', help='profile wimu process even if the goal is met')
+    p.add_argument('--json', metavar='FILE', help='also write the result as JSON')
+    args = p.parse_args(argv)
+    res = run(args.quick, args.minutes, args.orientation_minutes, True if args.profile else None)
+    print(table(res))
+    if args.json:
+        Path(args.json).write_text(json.dumps(res, indent=2) + '\n')
+    return 0
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
