@@ -124,12 +124,14 @@ class Player:
 
 def play(path: str | Path, patterns: Sequence[str] | None = None, rate: float = 1.0,
          loop: bool = False, start_offset: float = 0.0, clock: bool = False,
-         wait_for_subscribers: float = 0.0, stop: threading.Event | None = None,
+         wait_for_subscribers: float = 0.0, delay: float = 0.0,
+         stop: threading.Event | None = None,
          log: Callable[[str], None] | None = None) -> dict[str, int]:
     """Play a bag (repeatedly with ``loop``) until it ends or ``stop`` is set.
 
     ``wait_for_subscribers``: wait up to that many seconds for every topic to
-    have a subscriber before starting. Returns messages published per topic.
+    have a subscriber before starting; ``delay``: then wait that many seconds more
+    (time for recorders to discover the topics). Returns messages published per topic.
     """
     stop = stop or threading.Event()
     context = rclpy.Context()
@@ -145,6 +147,8 @@ def play(path: str | Path, patterns: Sequence[str] | None = None, rate: float = 
                 if log:
                     log('starting without subscribers on: '
                         + ', '.join(player.missing_subscribers()))
+            if delay > 0:
+                stop.wait(delay)
             while not stop.is_set():
                 sent = player.play_once(stop)
                 if not loop or sent == 0:

@@ -16,7 +16,8 @@ import numpy as np
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.rosbag2.writer import WriterError
 
-from wimu_ros.bag.typestore import typestore
+from wimu_ros.bag.typestore import WIMU_PACKET, has_type, typestore
+from wimu_ros.core.types import AmPacket
 
 STORAGES = {'sqlite3': StoragePlugin.SQLITE3, 'mcap': StoragePlugin.MCAP}
 BAG_VERSION = 8
@@ -26,6 +27,8 @@ MAG = 'sensor_msgs/msg/MagneticField'
 JOINT_STATE = 'sensor_msgs/msg/JointState'
 VECTOR3_STAMPED = 'geometry_msgs/msg/Vector3Stamped'
 CLOCK = 'rosgraph_msgs/msg/Clock'
+RAW_TOPIC = '/wimu/raw'
+"""Topic of the raw radio packets (WimuPacket) in bags."""
 
 _UNKNOWN_COV = np.array([-1.0] + [0.0] * 8)
 _ZERO_COV = np.zeros(9)
@@ -94,6 +97,13 @@ class BagWriter:
         if self._open:
             self._open = False
             self._writer.close()
+
+
+def seconds_to_ns(stamp: float) -> int:
+    """A float time in seconds as integer ns, rounded the way the driver node stamps headers."""
+    sec = int(stamp)
+    nsec = int(round((stamp - sec) * 1e9))
+    return sec * 1_000_000_000 + nsec
 
 
 def split_stamp(stamp_ns: int) -> tuple[int, int]:
@@ -181,3 +191,103 @@ def clock_msg(stamp: int) -> Any:
     sec, nsec = split_stamp(stamp)
     t = typestore().types
     return t[CLOCK](clock=t['builtin_interfaces/msg/Time'](sec=sec, nanosec=nsec))
+
+
+_NUMPY_OF = {'bool': np.bool_, 'byte': np.uint8, 'char': np.uint8, 'uint8': np.uint8,
+             'int8': np.int8, 'uint16': np.uint16, 'int16': np.int16, 'uint32': np.uint32,
+             'int32': np.int32, 'uint64': np.uint64, 'int64': np.int64, 'float32': np.float32,
+             'float64': np.float64}
+
+
+def _packet_values(stamp: int, frame_id: str, pkt: AmPacket, raw: Any = None) -> dict[str, Any]:
+    """Values of a raw packet by the field names WimuPacket.msg may use."""
+    vals: dict[str, Any] = {
+        'header': header(stamp, frame_id), 'node_id': pkt.src, 'src': pkt.src, 'dest': pkt.dest,
+        'group': pkt.group, 'length': pkt.length, 'am_type': pkt.am_type,
+        'dispatch': pkt.dispatch, 'payload': pkt.payload, 'data': pkt.payload,
+    }
+    if raw is not None:
+        vals.update(packet_number=raw.packet_number,
+                    rssi=-128 if raw.rssi is None else raw.rssi,
+                    samples_per_packet=raw.samples_per_packet)
+        for name in ('accel', 'mag', 'gyro'):
+            v = getattr(raw, name)
+            vals[name] = vals[f'{name}_counts'] = () if v is None else np.asarray(v, float)
+            vals[f'has_{name}'] = v is not None
+    return vals
+
+
+def _field_value(desc: tuple, value: Any) -> Any:
+    kind, spec = desc
+    kind = getattr(kind, 'name', kind)
+    if kind in ('ARRAY', 'SEQUENCE'):
+        (_, (base, _)), length = spec
+        arr = np.frombuffer(value, np.uint8) if isinstance(value, (bytes, bytearray)) \
+            else np.asarray(value if value is not None else ())
+        arr = arr.astype(_NUMPY_OF.get(base, np.float64))
+        if kind == 'ARRAY':
+            out = np.zeros(length, dtype=arr.dtype)
+            out[: min(length, len(arr))] = arr[:length]
+            return out
+        return arr
+    base = spec[0]
+    if base == 'string':
+        return '' if value is None else str(value)
+    if base == 'bool':
+        return bool(value)
+    if value is None:
+        value = 0
+    return float(value) if base.startswith('float') else int(value)
+
+
+def wimu_packet_msg(stamp: int, frame_id: str, pkt: AmPacket, raw: Any = None) -> Any:
+    """A WimuPacket message (msg_defs/WimuPacket.msg) of one radio packet.
+
+    ``raw`` is the packet's first decoded RawSample (packet number, RSSI,
+    counts). Fields are filled by name; a field the packet has no value for
+    gets its zero value. Raises KeyError when WimuPacket.msg is not installed.
+    """
+    if not has_type(WIMU_PACKET):
+        raise KeyError(f'{WIMU_PACKET}: msg_defs/WimuPacket.msg not found')
+    store = typestore()
+    vals = _packet_values(stamp, frame_id, pkt, raw)
+    fields = {}
+    for name, desc in store.fielddefs[WIMU_PACKET][1]:
+        kind = getattr(desc[0], 'name', desc[0])
+        if kind == 'NAME':
+            fields[name] = vals[name] if name in vals else store.types[desc[1]]()
+        else:
+            fields[name] = _field_value(desc, vals.get(name))
+    return store.types[WIMU_PACKET](**fields)
+
+
+def am_packet_from_msg(msg: Any) -> AmPacket:
+    """The AM packet a WimuPacket message holds (inverse of ``wimu_packet_msg``)."""
+    payload_field = 'payload' if hasattr(msg, 'payload') else 'data'
+    payload = bytes(np.asarray(getattr(msg, payload_field), dtype=np.uint8))
+    src = int(getattr(msg, 'node_id', getattr(msg, 'src', 0)))
+    return AmPacket(dest=int(getattr(msg, 'dest', 0)), src=src,
+                    length=int(getattr(msg, 'length', len(payload))),
+                    group=int(getattr(msg, 'group', 0x22)), am_type=int(msg.am_type),
+                    payload=payload, dispatch=int(getattr(msg, 'dispatch', 0)))
+
+
+class RawPacketBag:
+    """The driver's raw packet recorder: one WimuPacket per packet on /wimu/raw.
+
+    ``write`` takes a driver_core Reading (its packet and first sample).
+    """
+
+    def __init__(self, path: str | Path, storage: str = 'sqlite3', topic: str = RAW_TOPIC) -> None:
+        if not has_type(WIMU_PACKET):
+            raise KeyError(f'{WIMU_PACKET}: msg_defs/WimuPacket.msg not found')
+        self.topic = topic
+        self.bag = BagWriter(path, storage)
+
+    def write(self, reading: Any) -> None:
+        t = seconds_to_ns(reading.stamp)
+        self.bag.write(self.topic, WIMU_PACKET, t,
+                       wimu_packet_msg(t, reading.frame_id, reading.packet, reading.raw))
+
+    def close(self) -> None:
+        self.bag.close()

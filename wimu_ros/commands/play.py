@@ -24,6 +24,9 @@ def register(subparsers: argparse._SubParsersAction, name: str, help_text: str
                    help='publish the bag time on /clock (for use_sim_time)')
     p.add_argument('--wait-for-subscribers', type=float, default=0.0, metavar='S',
                    help='wait up to S seconds for every topic to have a subscriber')
+    p.add_argument('--delay', type=float, default=0.0, metavar='S',
+                   help='wait S seconds after creating the publishers (and any subscriber '
+                   'wait), e.g. for recorders to discover the topics')
     p.add_argument('--quiet', action='store_true', help='no log lines on stderr')
     p.set_defaults(func=run)
     return p
@@ -44,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
             print(text, file=sys.stderr, flush=True)
     try:
         counts = play(args.bag, args.topics, args.rate, args.loop, args.start_offset,
-                      args.clock, args.wait_for_subscribers, stop, log)
+                      args.clock, args.wait_for_subscribers, args.delay, stop, log)
     except (FileNotFoundError, ValueError) as exc:
         print(f'wimu play: {exc}', file=sys.stderr)
         return 1

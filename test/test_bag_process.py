@@ -1,0 +1,245 @@
+"""Simulated bags, `wimu process`, `wimu plot`, and play -> live nodes -> record."""
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rosbags.rosbag1 import Writer as Writer1
+from rosbags.typesys import Stores, get_typestore
+
+from wimu_ros.bag import writer as wr
+from wimu_ros.bag.processor import ProcessOptions, process
+from wimu_ros.bag.reader import BagReader
+from wimu_ros.bag.simulated import write_session
+from wimu_ros.core import arm
+from wimu_ros.core.orientation import make_method
+from wimu_ros.core.pairing import DtRule
+from wimu_ros.core.simulate import simulate_session
+
+BAGS = Path(__file__).resolve().parent.parent / 'bags'
+FREE = BAGS / 'free_10s.bag'
+SENSOR_TOPICS = ['/wimu/upper_arm/imu/data_raw', '/wimu/upper_arm/imu/mag',
+                 '/wimu/forearm/imu/data_raw', '/wimu/forearm/imu/mag']
+
+
+def joint_series(path: Path, topic: str) -> dict[int, np.ndarray]:
+    """stamp ns -> positions of the last message with that stamp."""
+    with BagReader(path) as bag:
+        return {wr.stamp_ns(m.header): np.asarray(m.position) for _, _, _, m in bag.messages([topic])}
+
+
+def topic_counts(path: Path) -> dict[str, int]:
+    with BagReader(path) as bag:
+        return {t: i.count for t, i in bag.topics.items()}
+
+
+def test_simulated_bag_is_what_the_driver_publishes(tmp_path):
+    counts = topic_counts(FREE)
+    for topic in SENSOR_TOPICS + ['/reference/joint_states']:
+        assert counts[topic] == 200, topic
+    with BagReader(FREE) as bag:
+        for topic, _, t, m in bag.messages(['/wimu/forearm/imu/data_raw', '/reference/joint_states']):
+            assert wr.stamp_ns(m.header) == t
+            if topic.endswith('data_raw'):
+                assert m.header.frame_id == 'forearm' and m.orientation_covariance[0] == -1.0
+                assert m.angular_velocity_covariance[0] == -1.0  # no gyro in 0x80 packets
+                assert 8.0 < np.linalg.norm([m.linear_acceleration.x, m.linear_acceleration.y,
+                                             m.linear_acceleration.z]) < 12.0
+            else:
+                assert m.name == arm.joint_names('right')
+    # regenerating with the same arguments gives the same bytes
+    session = simulate_session('free', 10.0, 20.0, 2, seed=2)
+    write_session(tmp_path / 'again.bag', session)
+    with BagReader(FREE) as a, BagReader(tmp_path / 'again.bag') as b:
+        assert [x[1:] for x in a.raw_messages()] == [x[1:] for x in b.raw_messages()]
+
+
+def test_process_from_raw_packets_reproduces_the_sensor_topics(tmp_path):
+    with BagReader(FREE) as bag:
+        raws = [m for _, _, _, m in bag.messages(['/wimu/raw'])]
+    assert len(raws) == 400 and raws[1].node_id == 2 and raws[1].header.frame_id == 'forearm'
+    assert len(raws[0].payload) == 15 and raws[0].has_mag and not raws[0].has_gyro
+    a, b = tmp_path / 'si.bag', tmp_path / 'raw.bag'
+    process(FREE, a, ProcessOptions())
+    report = process(FREE, b, ProcessOptions(from_raw=True))
+    assert set(SENSOR_TOPICS) <= set(report.replaced)
+    # same values; stamps go through float seconds (driver rule), so within a microsecond
+    with BagReader(FREE) as src, BagReader(b) as out:
+        for topic in SENSOR_TOPICS:
+            x = [m for _, _, _, m in src.messages([topic])]
+            y = [m for _, _, _, m in out.messages([topic])]
+            assert len(x) == len(y) == 200
+            field = 'magnetic_field' if topic.endswith('mag') else 'linear_acceleration'
+            for m, n in zip(x, y):
+                assert abs(wr.stamp_ns(m.header) - wr.stamp_ns(n.header)) < 1000
+                assert getattr(m, field) == getattr(n, field)
+    ja, jb = joint_series(a, '/arm/joint_states'), joint_series(b, '/arm/joint_states')
+    assert len(ja) == len(jb) == 200
+    np.testing.assert_array_equal(np.array([ja[k] for k in sorted(ja)]), np.array([jb[k] for k in sorted(jb)]))
+
+
+def node_like_joint_angles(path: Path, method: str, rate_hz: float = 20.0) -> dict[int, np.ndarray]:
+    """What the live nodes compute, one message at a time with update(), from the bag."""
+    methods = {s: make_method(method) for s in ('upper_arm', 'forearm')}
+    dts = {s: DtRule(rate_hz) for s in methods}
+    mags: dict[tuple[str, int], np.ndarray] = {}
+    latest: dict[str, np.ndarray] = {}
+    out = {}
+    with BagReader(path) as bag:
+        for topic, _, _, m in bag.messages(SENSOR_TOPICS):
+            sensor = topic.split('/')[2]
+            stamp = wr.stamp_ns(m.header)
+            v = m.magnetic_field if topic.endswith('mag') else m.linear_acceleration
+            vec = np.array([v.x, v.y, v.z])
+            if topic.endswith('mag'):
+                mags[(sensor, stamp)] = vec
+                continue
+            res = methods[sensor].update(vec, mags.pop((sensor, stamp)), None, dts[sensor](stamp * 1e-9))
+            if method == 'paper':
+                latest[sensor] = np.array([res.pitch, res.yaw, res.roll])
+            elif res.valid:
+                latest[sensor] = res.quat
+            if len(latest) == 2:
+                fn = arm.paper_joint_angles if method == 'paper' else arm.joint_angles
+                out[stamp] = fn(latest['upper_arm'], latest['forearm'])
+    return out
+
+
+@pytest.mark.parametrize('method', ['ecompass', 'paper'])
+def test_process_matches_streaming_nodes_and_reference(tmp_path, method):
+    out = tmp_path / 'out.bag'
+    report = process(FREE, out, ProcessOptions(method=method, chunk=64))
+    counts = topic_counts(out)
+    # everything in is out, plus one orientation per sample and one joint state per stamp
+    for topic, n in topic_counts(FREE).items():
+        assert counts[topic] == n, topic
+    assert report.read == report.copied == sum(topic_counts(FREE).values())
+    for s in ('upper_arm', 'forearm'):
+        assert counts[f'/wimu/{s}/imu/data'] == counts[f'/wimu/{s}/rpy'] == 200
+    assert counts['/arm/joint_states'] == 200
+    est = joint_series(out, '/arm/joint_states')
+    live = node_like_joint_angles(FREE, method)
+    assert sorted(est) == sorted(live)
+    for stamp, angles in live.items():
+        np.testing.assert_allclose(est[stamp], angles, atol=1e-9, rtol=0)
+    if method == 'ecompass':
+        ref = joint_series(out, '/reference/joint_states')
+        err = np.array([est[s] - ref[s] for s in sorted(est)][10:])
+        rms = np.degrees(np.sqrt((err ** 2).mean(axis=0)))
+        assert np.all(rms < 5.0), rms
+
+
+def test_process_any_rep145_imu_from_ros1_bag(tmp_path):
+    store1 = get_typestore(Stores.ROS1_NOETIC)
+    T = store1.types
+    path = tmp_path / 'phone.bag'
+    hdr = lambda k: T['std_msgs/msg/Header'](seq=k, stamp=T['builtin_interfaces/msg/Time'](sec=100, nanosec=k * 10_000_000), frame_id='imu')  # noqa: E731
+    V = T['geometry_msgs/msg/Vector3']
+    with Writer1(path) as w:
+        ci = w.add_connection('/imu/data_raw', 'sensor_msgs/msg/Imu', typestore=store1)
+        cm = w.add_connection('/imu/mag', 'sensor_msgs/msg/MagneticField', typestore=store1)
+        for k in range(40):
+            t = 100_000_000_000 + k * 10_000_000
+            mag = T['sensor_msgs/msg/MagneticField'](header=hdr(k), magnetic_field=V(x=0.0, y=3e-5, z=-4e-5),
+                                                      magnetic_field_covariance=np.zeros(9))
+            imu = T['sensor_msgs/msg/Imu'](header=hdr(k), orientation=T['geometry_msgs/msg/Quaternion'](x=0.0, y=0.0, z=0.0, w=1.0),
+                                           orientation_covariance=np.r_[-1.0, np.zeros(8)],
+                                           angular_velocity=V(x=0.0, y=0.0, z=0.0), angular_velocity_covariance=np.zeros(9),
+                                           linear_acceleration=V(x=0.0, y=0.0, z=9.81), linear_acceleration_covariance=np.zeros(9))
+            w.write(cm, t, store1.serialize_ros1(mag, 'sensor_msgs/msg/MagneticField'))
+            w.write(ci, t, store1.serialize_ros1(imu, 'sensor_msgs/msg/Imu'))
+    out = tmp_path / 'out.bag'
+    report = process(path, out, ProcessOptions(prefixes=['/'], rate_hz=100.0))
+    assert report.pairs == {'imu': 40}
+    assert any('no joint angles' in n for n in report.notes)
+    counts = topic_counts(out)
+    assert counts == {'/imu/data_raw': 40, '/imu/mag': 40, '/imu/data': 40, '/rpy': 40}
+    with BagReader(out) as bag:
+        q = [m.orientation for _, _, _, m in bag.messages(['/imu/data'])][-1]
+    # flat, z up, field north: the sensor frame is ENU, the identity
+    np.testing.assert_allclose([q.x, q.y, q.z, abs(q.w)], [0, 0, 0, 1], atol=1e-12)
+    with pytest.raises(ValueError, match='under prefix /wimu/nothing'):
+        process(path, tmp_path / 'x.bag', ProcessOptions(prefixes=['/wimu/nothing']))
+
+
+def test_plot_writes_one_png_per_joint(tmp_path):
+    out = tmp_path / 'p.bag'
+    process(FREE, out, ProcessOptions())
+    proc = subprocess.run([sys.executable, '-m', 'wimu_ros.cli', 'plot', str(out), '--out',
+                           str(tmp_path / 'png')], capture_output=True, text=True, timeout=120,
+                          cwd=str(BAGS.parent))
+    assert proc.returncode == 0, proc.stderr
+    files = sorted((tmp_path / 'png').glob('*.png'))
+    assert [f.stem for f in files] == sorted(arm.joint_names('right'))
+    for f in files:
+        assert f.read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
+
+
+def test_play_nodes_record_loses_nothing_and_matches_process(tmp_path, ros_env):
+    """bag -> wimu play -> orientation + joint_angles nodes -> wimu record: compared offline."""
+    def start(args):
+        return subprocess.Popen([sys.executable, '-m', *args], env=ros_env, cwd=str(BAGS.parent),
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    rec_path = tmp_path / 'live.bag'
+    nodes = [start(['wimu_ros.nodes.orientation']), start(['wimu_ros.nodes.joint_angles'])]
+    rec = start(['wimu_ros.cli', 'record', str(rec_path)])
+    try:
+        # the recorder subscribes to the nodes' outputs before anything is played
+        wanted = {'/arm/joint_states', '/wimu/upper_arm/rpy', '/wimu/forearm/rpy',
+                  '/wimu/upper_arm/imu/data', '/wimu/forearm/imu/data'}
+        while wanted:
+            line = rec.stderr.readline()
+            assert line, 'recorder ended early'
+            if line.startswith('recording /'):
+                wanted.discard(line.split()[1])
+        play = subprocess.run([sys.executable, '-m', 'wimu_ros.cli', 'play', str(FREE), '--rate', '4',
+                               '--topics', '/wimu/*', '--wait-for-subscribers', '30', '--delay', '2.5'],
+                              env=ros_env, capture_output=True, text=True, timeout=120)
+        assert play.returncode == 0, play.stderr
+        time.sleep(2.0)  # the nodes' last outputs are in flight (not an assertion)
+        rec.send_signal(signal.SIGINT)
+        stdout, stderr = rec.communicate(timeout=60)
+    finally:
+        for p in nodes + [rec]:
+            if p.poll() is None:
+                p.terminate()
+        for p in nodes + [rec]:
+            try:
+                p.communicate(timeout=5)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.communicate()
+    counts = topic_counts(rec_path)
+    for topic in SENSOR_TOPICS:
+        assert counts[topic] == 200, (topic, counts)
+    for s in ('upper_arm', 'forearm'):
+        assert counts[f'/wimu/{s}/imu/data'] == 200 and counts[f'/wimu/{s}/rpy'] == 200
+    live = joint_series(rec_path, '/arm/joint_states')
+    offline = tmp_path / 'offline.bag'
+    process(FREE, offline, ProcessOptions())
+    est = joint_series(offline, '/arm/joint_states')
+    # Live, the first imu/data_raw may beat its imu/mag (two topics, no order across them):
+    # the Pairer then sends it without a magnetometer sample, so the first stamp may have no
+    # valid orientation and the next history_size (5) samples average one mag sample less.
+    stamps = sorted(est)
+    assert set(live) <= set(stamps) and set(stamps[1:]) <= set(live)
+    # per sensor the live orientation node and the offline batch agree to 1e-9 rad
+    for s in ('upper_arm', 'forearm'):
+        topic = f'/wimu/{s}/rpy'
+        with BagReader(rec_path) as a, BagReader(offline) as b:
+            lv = {wr.stamp_ns(m.header): m.vector for _, _, _, m in a.messages([topic])}
+            of = {wr.stamp_ns(m.header): m.vector for _, _, _, m in b.messages([topic])}
+        assert sorted(lv) == sorted(of)
+        for stamp in sorted(of)[6:]:
+            np.testing.assert_allclose([lv[stamp].x, lv[stamp].y, lv[stamp].z],
+                                       [of[stamp].x, of[stamp].y, of[stamp].z], atol=1e-9, rtol=0)
+    # The live joint_angles node combines the newest orientation of each sensor in arrival
+    # order; when DDS delivers upper_arm(t+1) before forearm(t), its message of stamp t
+    # mixes two instants. Everywhere else it equals the offline result to 1e-9 rad.
+    same = [np.allclose(live[t], est[t], atol=1e-9, rtol=0) for t in stamps[6:]]
+    assert sum(same) >= 0.9 * len(same), f'{len(same) - sum(same)} of {len(same)} stamps differ'

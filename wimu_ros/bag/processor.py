@@ -1,0 +1,381 @@
+"""The offline pipeline over a bag: calibration, orientation, joint angles; no ROS graph.
+
+Same core and same rules as the live nodes, so a session gives the same numbers:
+
+* pairing: ``core.pairing.Pairer`` per sensor, fed in bag order (imu/data_raw
+  with imu/mag by exact stamp); samples still waiting at the end of the bag
+  are left out, as in a live node that stops;
+* dt: ``core.pairing.DtRule(rate_hz)`` on the pairs' header stamps
+  (first sample and non-advancing stamps: 1 / rate_hz);
+* orientation: ``core.orientation.make_method(...).batch`` on chunks of pairs,
+  the vectorised twin of the node's per-message ``update``;
+* joint angles: the node's definitions (``auto``: paper for the paper method,
+  else exact); exact/isb take only valid orientations. One JointState per
+  stamp at which either sensor has a new orientation (once both have one),
+  from the newest orientation of each: the live node's last message of that
+  stamp.
+
+Streaming: messages are read in time order and handled in chunks, so memory
+stays flat however long the bag. Raw packets (WimuPacket) are decoded through
+``DriverCore`` when asked (``from_raw``) or when the bag has no sensor topics.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TextIO
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from wimu_ros.bag import reader as rd
+from wimu_ros.bag import writer as wr
+from wimu_ros.bag.typestore import WIMU_PACKET, typestore
+from wimu_ros.core import arm
+from wimu_ros.core import calibration as cal_mod
+from wimu_ros.core import orientation as core_orientation
+from wimu_ros.core.driver_core import DriverCore
+from wimu_ros.core.framing import encode_am
+from wimu_ros.core.layout import PacketDecoder
+from wimu_ros.core.pairing import DtRule, Pairer
+
+ORIENTATION_VAR = math.radians(2.0) ** 2
+"""Orientation variance reported on valid estimates (the orientation node's value)."""
+JOINT_TOPIC = '/arm/joint_states'
+DEFINITIONS = ('auto', 'paper', 'exact', 'isb')
+
+
+@dataclass
+class ProcessOptions:
+    """Parameters, with the live nodes' defaults."""
+
+    method: str = 'ecompass'
+    history_size: int = 5
+    magnetic_inclination_deg: float = 41.0
+    rate_hz: float = 20.0
+    definition: str = 'auto'
+    side: str = 'right'
+    shoulder_sensor: str = 'upper_arm'
+    elbow_sensor: str = 'forearm'
+    prefixes: Sequence[str] | None = None
+    """REP 145 namespaces to read; None: every P with P/imu/data_raw in the bag."""
+    from_raw: bool | None = None
+    """Decode /wimu/raw packets; None: only when the bag has no sensor topics."""
+    calibration: str | None = None
+    """Calibration file or directory for decoded packets (implies from_raw)."""
+    sensors: dict[int, str] = field(default_factory=lambda: {1: 'upper_arm', 2: 'forearm'})
+    chunk: int = 2000
+    storage: str = 'sqlite3'
+
+    def resolved_definition(self) -> str:
+        if self.definition not in DEFINITIONS:
+            raise ValueError(f'definition {self.definition!r}: expected one of {DEFINITIONS}')
+        if self.definition == 'auto':
+            return 'paper' if self.method == 'paper' else 'exact'
+        return self.definition
+
+
+@dataclass
+class ProcessReport:
+    """What ``process`` read and wrote."""
+
+    read: int = 0
+    copied: int = 0
+    counts: dict[str, int] = field(default_factory=dict)
+    pairs: dict[str, int] = field(default_factory=dict)
+    replaced: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+
+
+def _vec(v: Any) -> tuple[float, float, float]:
+    return (v.x, v.y, v.z)
+
+
+class SensorTrack:
+    """One sensor: pairing, dt rule, orientation method; results in chunks."""
+
+    def __init__(self, prefix: str, opts: ProcessOptions) -> None:
+        self.prefix = rd.normalize_prefix(prefix)
+        self.name = rd.sensor_name(prefix)
+        self.pairer = Pairer()
+        self.dt = DtRule(opts.rate_hz)
+        self.method = core_orientation.make_method(
+            opts.method, history_size=int(opts.history_size),
+            magnetic_inclination_deg=float(opts.magnetic_inclination_deg))
+        self.pending: list[Any] = []
+        self.count = 0
+
+    def add_imu(self, stamp: int, log_time: int, msg: Any) -> None:
+        self.pending += self.pairer.add_imu(stamp, (msg, log_time))
+
+    def add_mag(self, stamp: int, msg: Any) -> None:
+        self.pending += self.pairer.add_mag(stamp, msg)
+
+    def run(self) -> dict[str, Any] | None:
+        """Orientation of the pending pairs (vectorised); None when there are none."""
+        pairs, self.pending = self.pending, []
+        if not pairs:
+            return None
+        n = len(pairs)
+        accel = np.empty((n, 3))
+        mag = np.full((n, 3), np.nan)
+        gyro = np.full((n, 3), np.nan)
+        dts = np.empty(n)
+        for k, p in enumerate(pairs):
+            imu = p.imu[0]
+            accel[k] = _vec(imu.linear_acceleration)
+            if imu.angular_velocity_covariance[0] != -1.0:
+                gyro[k] = _vec(imu.angular_velocity)
+            if p.mag is not None:
+                mag[k] = _vec(p.mag.magnetic_field)
+            dts[k] = self.dt(p.stamp * 1e-9)
+        out = self.method.batch(accel, mag, gyro, dts)
+        out['stamp'] = np.array([p.stamp for p in pairs], dtype=np.int64)
+        out['log_time'] = np.array([p.imu[1] for p in pairs], dtype=np.int64)
+        out['imu'] = [p.imu[0] for p in pairs]
+        self.count += n
+        return out
+
+
+class JointMerger:
+    """Merges two sensors' orientation streams into joint angles in stamp order."""
+
+    def __init__(self, definition: str, names: list[str], max_queue: int) -> None:
+        self.definition = definition
+        self.names = names
+        self.max_queue = max_queue
+        self.queues: dict[str, list[tuple[int, int, Any]]] = {'upper': [], 'forearm': []}
+        self.latest: dict[str, Any] = {'upper': None, 'forearm': None}
+
+    def push(self, role: str, res: dict[str, Any]) -> None:
+        if self.definition == 'paper':
+            values = list(np.stack([res['pitch'], res['yaw'], res['roll']], axis=-1))
+            keep = np.ones(len(values), dtype=bool)
+        else:
+            values = list(Rotation.from_quat(res['quat']).as_matrix())
+            keep = np.asarray(res['valid'], dtype=bool)
+        self.queues[role] += [(int(s), int(t), v) for s, t, v, ok in
+                              zip(res['stamp'], res['log_time'], values, keep) if ok]
+
+    def pop(self, final: bool = False) -> list[tuple[int, int, np.ndarray]]:
+        """(stamp, log_time, angles (5,)) of every stamp that can no longer change."""
+        qu, qf = self.queues['upper'], self.queues['forearm']
+        if final or len(qu) > self.max_queue or len(qf) > self.max_queue:
+            limit = max(q[-1][0] for q in (qu, qf) if q) if (qu or qf) else -1
+        elif qu and qf:
+            limit = min(qu[-1][0], qf[-1][0])
+        else:
+            return []
+        events = sorted([(s, 0, t, v) for s, t, v in qu if s <= limit]
+                        + [(s, 1, t, v) for s, t, v in qf if s <= limit], key=lambda e: e[:2])
+        self.queues['upper'] = [e for e in qu if e[0] > limit]
+        self.queues['forearm'] = [e for e in qf if e[0] > limit]
+        stamps, logs, ups, fos = [], [], [], []
+        group_log = 0
+        for i, (s, role, t, v) in enumerate(events):
+            self.latest['upper' if role == 0 else 'forearm'] = v
+            group_log = t if i == 0 or events[i - 1][0] != s else max(group_log, t)
+            last_of_stamp = i + 1 == len(events) or events[i + 1][0] != s
+            if last_of_stamp and self.latest['upper'] is not None \
+                    and self.latest['forearm'] is not None:
+                stamps.append(s)
+                logs.append(group_log)
+                ups.append(self.latest['upper'])
+                fos.append(self.latest['forearm'])
+        if not stamps:
+            return []
+        U, F = np.asarray(ups), np.asarray(fos)
+        if self.definition == 'paper':
+            angles = arm.paper_joint_angles(U, F)
+        elif self.definition == 'isb':
+            angles = arm.isb_joint_angles(U, F)
+        else:
+            angles = arm.joint_angles(U, F)
+        return list(zip(stamps, logs, np.asarray(angles).reshape(-1, 5)))
+
+
+def _calibrations(spec: str | None) -> Callable[[int], Any] | None:
+    """node id -> Calibration from a file (its own node) or a directory; None = defaults."""
+    if not spec:
+        return None
+    path = Path(spec)
+    if path.is_dir():
+        return lambda nid: cal_mod.load_or_default(path, nid)[0]
+    one = cal_mod.load(path)
+    return lambda nid: one if one.node_id == nid else cal_mod.shimmer_default(node_id=nid)
+
+
+class Progress:
+    """A text progress bar on a terminal, and one summary line at the end in any case."""
+
+    def __init__(self, total: int, stream: TextIO | None = None) -> None:
+        self.total = max(int(total), 1)
+        self.stream = stream if stream is not None else sys.stderr
+        self.tty = bool(getattr(self.stream, 'isatty', lambda: False)())
+        self._shown = -1
+
+    def update(self, done: int) -> None:
+        if not self.tty:
+            return
+        pct = min(100, done * 100 // self.total)
+        if pct != self._shown:
+            self._shown = pct
+            bar = '#' * (pct // 4) + '.' * (25 - pct // 4)
+            self.stream.write(f'\r[{bar}] {pct:3d}% {done}/{self.total} messages')
+            self.stream.flush()
+
+    def finish(self, text: str) -> None:
+        if self.tty:
+            self.stream.write('\r' + ' ' * 60 + '\r')
+        self.stream.write(text + '\n')
+        self.stream.flush()
+
+
+def process(inp: str | Path, out: str | Path, opts: ProcessOptions | None = None,
+            progress: Progress | None = None) -> ProcessReport:
+    """Run the pipeline over ``inp``; ``out`` gets the input plus imu/data, rpy, joint states.
+
+    Input topics the pipeline writes itself (orientations, joint states, and the
+    sensor topics when packets are decoded) are replaced, not copied.
+    """
+    opts = opts or ProcessOptions()
+    definition = opts.resolved_definition()
+    report = ProcessReport()
+    store = typestore()
+    with rd.BagReader(inp) as bag:
+        found = rd.imu_prefixes(bag.topics)
+        from_raw = opts.from_raw
+        if from_raw is None:
+            from_raw = bool(opts.calibration) or (not found and wr.RAW_TOPIC in bag.topics)
+        if from_raw and wr.RAW_TOPIC not in bag.topics:
+            raise ValueError(f'{inp}: no raw packets ({wr.RAW_TOPIC}) to decode')
+        driver = None
+        if from_raw:
+            driver = DriverCore(PacketDecoder.from_config(), opts.sensors, opts.rate_hz,
+                                calibrations=_calibrations(opts.calibration))
+            prefixes = [f'/wimu/{n}' for n in opts.sensors.values()]
+        elif opts.prefixes is not None:
+            prefixes = [rd.normalize_prefix(p) for p in opts.prefixes]
+            missing = [p for p in prefixes if rd.prefix_topic(p, rd.DATA_RAW) not in bag.topics]
+            if missing:
+                raise ValueError(f'{inp}: no {rd.DATA_RAW} topic under prefix '
+                                 + ', '.join(p or '/' for p in missing))
+        else:
+            prefixes = found
+        if not prefixes:
+            raise ValueError(f'{inp}: no sensor topics (P/{rd.DATA_RAW}) and no raw packets')
+        tracks = {p: SensorTrack(p, opts) for p in prefixes}
+        by_name = {t.name: t for t in tracks.values()}
+        roles = {}
+        for role, name in (('upper', opts.shoulder_sensor), ('forearm', opts.elbow_sensor)):
+            if name in by_name:
+                roles[by_name[name].prefix] = role
+        if len(roles) < 2:
+            report.notes.append(f'no joint angles: need sensors {opts.shoulder_sensor!r} and '
+                                f'{opts.elbow_sensor!r}, have {sorted(by_name)}')
+        merger = JointMerger(definition, arm.joint_names(opts.side), 4 * opts.chunk)
+        inputs: dict[str, tuple[SensorTrack, str]] = {}
+        written = {JOINT_TOPIC} if len(roles) == 2 else set()
+        for p, track in tracks.items():
+            inputs[rd.prefix_topic(p, rd.DATA_RAW)] = (track, 'imu')
+            inputs[rd.prefix_topic(p, rd.MAG)] = (track, 'mag')
+            written |= {rd.prefix_topic(p, rd.DATA), rd.prefix_topic(p, rd.RPY)}
+            if from_raw:
+                written |= {rd.prefix_topic(p, rd.DATA_RAW), rd.prefix_topic(p, rd.MAG)}
+        report.replaced = sorted(t for t in written if t in bag.topics)
+        progress = progress or Progress(bag.message_count)
+
+        with wr.BagWriter(out, opts.storage) as dst:
+            def flush(track: SensorTrack) -> None:
+                res = track.run()
+                if res is None:
+                    return
+                _write_orientations(dst, track, res)
+                role = roles.get(track.prefix)
+                if role is not None:
+                    merger.push(role, res)
+
+            def write_joints(final: bool = False) -> None:
+                if len(roles) < 2:
+                    return
+                for stamp, log_time, angles in merger.pop(final):
+                    dst.write(JOINT_TOPIC, wr.JOINT_STATE, log_time,
+                              wr.joint_state_msg(stamp, merger.names, angles))
+
+            def feed_si(topic: str, stamp: int, log_time: int, msg: Any) -> None:
+                track, kind = inputs[topic]
+                if kind == 'imu':
+                    track.add_imu(stamp, log_time, msg)
+                    if len(track.pending) >= opts.chunk:
+                        flush(track)
+                        write_joints()
+                else:
+                    track.add_mag(stamp, msg)
+
+            for topic, msgtype, t, raw in bag.raw_messages():
+                report.read += 1
+                if topic not in written:
+                    dst.write_raw(topic, msgtype, t, raw)
+                    report.copied += 1
+                if driver is not None and topic == wr.RAW_TOPIC and msgtype == WIMU_PACKET:
+                    pkt_msg = store.deserialize_cdr(raw, msgtype)
+                    rx = wr.stamp_ns(pkt_msg.header) * 1e-9
+                    for r in driver.feed_packet(encode_am(wr.am_packet_from_msg(pkt_msg)), rx):
+                        for topic_si, msg in _si_messages(r):
+                            if topic_si in inputs:
+                                dst.write(topic_si, msg[0], t, msg[1])
+                                feed_si(topic_si, wr.stamp_ns(msg[1].header), t, msg[1])
+                elif driver is None and topic in inputs:
+                    msg = store.deserialize_cdr(raw, msgtype)
+                    feed_si(topic, wr.stamp_ns(msg.header), t, msg)
+                if report.read % 1000 == 0:
+                    progress.update(report.read)
+            for track in tracks.values():
+                flush(track)
+            write_joints(final=True)
+            progress.update(report.read)
+            report.counts = dict(dst.counts)
+        report.pairs = {t.name: t.count for t in tracks.values()}
+    progress.finish(summary(report, out))
+    return report
+
+
+def summary(report: ProcessReport, out: str | Path) -> str:
+    """The one-line result of a run."""
+    pairs = ', '.join(f'{k} {v}' for k, v in sorted(report.pairs.items()))
+    return (f'read {report.read} messages, copied {report.copied}; orientations: {pairs}; '
+            f'{report.counts.get(JOINT_TOPIC, 0)} joint states -> {out}')
+
+
+def _si_messages(r: Any) -> list[tuple[str, tuple[str, Any]]]:
+    """The driver node's messages for one Reading (mag first, as it publishes)."""
+    stamp = wr.seconds_to_ns(r.stamp)
+    out = []
+    if r.mag is not None:
+        out.append((f'/wimu/{r.sensor}/{rd.MAG}', (wr.MAG, wr.mag_msg(stamp, r.frame_id, r.mag))))
+    out.append((f'/wimu/{r.sensor}/{rd.DATA_RAW}',
+                (wr.IMU, wr.imu_msg(stamp, r.frame_id, r.accel, r.gyro))))
+    return out
+
+
+def _write_orientations(dst: wr.BagWriter, track: SensorTrack, res: dict[str, Any]) -> None:
+    t = typestore().types
+    Quaternion = t['geometry_msgs/msg/Quaternion']
+    valid_cov = np.diag([ORIENTATION_VAR] * 3).reshape(9)
+    invalid_cov = np.array([-1.0] + [0.0] * 8)
+    data_topic = rd.prefix_topic(track.prefix, rd.DATA)
+    rpy_topic = rd.prefix_topic(track.prefix, rd.RPY)
+    for k, imu in enumerate(res['imu']):
+        qx, qy, qz, qw = (float(c) for c in res['quat'][k])
+        log_time = int(res['log_time'][k])
+        out = dataclasses.replace(imu, orientation=Quaternion(x=qx, y=qy, z=qz, w=qw),
+                                  orientation_covariance=(valid_cov if res['valid'][k]
+                                                          else invalid_cov).copy())
+        dst.write(data_topic, wr.IMU, log_time, out)
+        rpy = t[wr.VECTOR3_STAMPED](header=imu.header, vector=t['geometry_msgs/msg/Vector3'](
+            x=float(res['pitch'][k]), y=float(res['yaw'][k]), z=float(res['roll'][k])))
+        dst.write(rpy_topic, wr.VECTOR3_STAMPED, log_time, rpy)

@@ -1,0 +1,31 @@
+"""`wimu plot BAG --out DIR`: PNG figures of the joint angles over time."""
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def register(subparsers: argparse._SubParsersAction, name: str, help_text: str
+             ) -> argparse.ArgumentParser:
+    p = subparsers.add_parser(name, help=help_text, description=(
+        'One PNG per joint: /arm/joint_states over time, with /reference/joint_states '
+        'where the bag has it.'))
+    p.add_argument('bag', metavar='BAG', help='input bag')
+    p.add_argument('--out', required=True, metavar='DIR', help='folder for the PNG files')
+    p.add_argument('--topic', default='/arm/joint_states', help='joint state topic to plot')
+    p.add_argument('--reference', default='/reference/joint_states', help='reference topic')
+    p.set_defaults(func=run)
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    from wimu_ros.bag.plot import plot_bag
+
+    try:
+        files = plot_bag(args.bag, args.out, args.topic, args.reference)
+    except (FileNotFoundError, ValueError) as exc:
+        print(f'wimu plot: {exc}', file=sys.stderr)
+        return 1
+    for f in files:
+        print(f)
+    return 0
