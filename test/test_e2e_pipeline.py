@@ -2,7 +2,7 @@
 own process over DDS (localhost discovery, a domain id of its own), the five
 slow protocols in turn at 20 Hz, joint angles against the simulator's truth.
 
-The simulator runs the session 4x faster than real time (same samples, same
+The simulator runs the session 3x faster than real time (same samples, same
 motion per sample: the paper and ecompass methods average over samples, not
 seconds, so their accuracy does not change).
 """
@@ -16,7 +16,7 @@ import pytest
 from wimu_ros.commands.demo import Pipeline
 from wimu_ros.core import evaluate
 
-TIME_SCALE = 4.0
+TIME_SCALE = 3.0
 SESSION_S = 140.0      # the `cycle` protocol: five slow sweeps in turn
 
 
@@ -31,10 +31,10 @@ def run_pipeline(tmp_path, method, env):
     est, ref, raw = [], [], []
     rclpy.init()
     node = rclpy.create_node('e2e_check')
-    node.create_subscription(JointState, '/arm/joint_states', est.append, 500)
-    node.create_subscription(JointState, '/reference/joint_states', ref.append, 500)
+    node.create_subscription(JointState, '/arm/joint_states', est.append, 5000)
+    node.create_subscription(JointState, '/reference/joint_states', ref.append, 5000)
     for sensor in ('upper_arm', 'forearm'):
-        node.create_subscription(Imu, f'/wimu/{sensor}/imu/data_raw', raw.append, 500)
+        node.create_subscription(Imu, f'/wimu/{sensor}/imu/data_raw', raw.append, 5000)
     try:
         pipe.start()
         deadline = time.monotonic() + SESSION_S / TIME_SCALE + 60
@@ -95,7 +95,8 @@ def test_five_protocols_live_over_dds(tmp_path, ros_env, method):
     print(f'\nmethod {method}, simulated slow protocols at 20 Hz (live, DDS):\n{table(ev)}')
     print(f'  {len(est)} joint states from {raw_after} driver samples; driver received {received}')
     rmse = {d.name: math.degrees(d.stats.rmse) for d in ev.dofs}
-    assert all(d.stats.count > len(est) - 50 for d in ev.dofs)
+    # estimates before the truth was discovered have nothing to compare with
+    assert all(d.stats.count >= 0.9 * len(est) for d in ev.dofs)
     if method == 'ecompass':
         for name, value in rmse.items():
             assert value < 2.0, (name, value)

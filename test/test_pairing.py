@@ -29,9 +29,20 @@ def test_lost_mag_sample_uses_the_newest_earlier_one():
     assert pr.unmatched == 1
 
 
-def test_imu_without_magnetometer_passes_straight_through():
+def test_first_imu_sample_waits_for_its_mag():
+    # DDS may deliver the first data_raw before the first mag of the same stamp
     pr = Pairer()
-    assert stamps(pr.add_imu(5, 'a') + pr.add_imu(6, 'b')) == [(5, 'a', None), (6, 'b', None)]
+    out = pr.add_imu(1, 'i1') + pr.add_mag(1, 'm1') + pr.add_imu(2, 'i2') + pr.add_mag(2, 'm2')
+    assert stamps(out) == [(1, 'i1', 'm1'), (2, 'i2', 'm2')]
+
+
+def test_imu_without_magnetometer_passes_through_after_max_wait():
+    pr = Pairer(max_wait=2)
+    out = pr.add_imu(1, 'a') + pr.add_imu(2, 'b')
+    assert out == []                      # still waiting for a first mag sample
+    out = pr.add_imu(3, 'c')              # third: no magnetometer on this IMU
+    assert stamps(out) == [(1, 'a', None), (2, 'b', None), (3, 'c', None)]
+    assert stamps(pr.add_imu(4, 'd')) == [(4, 'd', None)]
 
 
 def test_waiting_is_bounded():

@@ -5,7 +5,10 @@ same stamp, but DDS does not order two topics against each other. ``Pairer``
 matches them by exact stamp so the live node and the offline processor see
 the same pairs in the same order. IMUs from elsewhere may send magnetometer
 samples at other instants or not at all; then each IMU sample takes the
-newest magnetometer sample not after it (or None when there is none).
+newest magnetometer sample not after it (or None when there is none). A
+stream whose first ``max_wait`` IMU samples came with no magnetometer sample
+at all is taken to have none, and its samples pass straight through from
+then on (until a magnetometer sample shows up).
 """
 from __future__ import annotations
 
@@ -35,10 +38,11 @@ class Pairer:
         self._imu: OrderedDict[float, Any] = OrderedDict()
         self._mag: OrderedDict[float, Any] = OrderedDict()
         self._seen_mag = False
+        self._no_mag = False  # gave up waiting: an IMU without magnetometer
         self.unmatched = 0  # IMU samples sent without their own mag sample
 
     def add_imu(self, stamp: float, imu: Any) -> list[Pair]:
-        if not self._seen_mag:
+        if self._no_mag:
             return [Pair(stamp, imu, None)]
         if stamp in self._mag:
             return self._flush_before(stamp) + [Pair(stamp, imu, self._mag[stamp])]
@@ -47,11 +51,15 @@ class Pairer:
         if self._newest_mag() is not None and self._newest_mag() > stamp:
             out = self._flush_before(float('inf'))
         while len(self._imu) > self.max_wait:
+            if not self._seen_mag:
+                self._no_mag = True
+                return out + self._flush_before(float('inf'))
             out.append(self._emit_oldest())
         return out
 
     def add_mag(self, stamp: float, mag: Any) -> list[Pair]:
         self._seen_mag = True
+        self._no_mag = False
         self._mag[stamp] = mag
         while len(self._mag) > self.mag_memory:
             self._mag.popitem(last=False)

@@ -26,7 +26,8 @@ from wimu_ros.core.layout import LayoutError, PacketDecoder
 from wimu_ros.nodes.params import (Param, ParameterValueError, declare_all, parse_sensors,
                                    positive)
 
-QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+# deep queues: a busy machine may stall a subscriber for a moment; nothing is lost
+QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
 BAUDS = (9600, 19200, 38400, 57600, 115200, 230400, 460800, 921600)
 
 PARAMS = [

@@ -24,7 +24,8 @@ from wimu_ros.core import orientation as core_orientation
 from wimu_ros.core.pipeline import resolve_definition
 from wimu_ros.nodes.params import Param, declare_all
 
-QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+# deep queues: a busy machine may stall a node for a moment; nothing is lost
+QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
 DEFINITIONS = ('auto', 'paper', 'exact', 'isb')
 
 PARAMS = [

@@ -12,7 +12,7 @@ import sys
 import rclpy
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 
-from wimu_ros.nodes.params import ParameterValueError, init_rclpy
+from wimu_ros.nodes.params import ParameterValueError, init_rclpy, spin_until_interrupted
 
 
 def main(args=None) -> int:
@@ -27,7 +27,7 @@ def main(args=None) -> int:
         for cls in (DriverNode, OrientationNode, JointAnglesNode):
             nodes.append(cls())
             executor.add_node(nodes[-1])
-        executor.spin()
+        spin_until_interrupted(executor)
     except ParameterValueError as exc:
         print(f'[FATAL] {exc}', file=sys.stderr, flush=True)
         return 2

@@ -22,7 +22,8 @@ from wimu_ros.core import orientation as core_orientation
 from wimu_ros.core.pairing import DtRule, Pairer
 from wimu_ros.nodes.params import Param, ParameterValueError, declare_all, positive, sensor_names
 
-QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+# deep queues: a busy machine may stall a node for a moment; nothing is lost
+QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
 # orientation uncertainty we report (rad^2 on the diagonal); the ecompass and
 # fused methods are within a few degrees on slow motion (see README table)
 ORIENTATION_VAR = math.radians(2.0) ** 2

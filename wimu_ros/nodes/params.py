@@ -120,6 +120,19 @@ def init_rclpy(args=None) -> None:
     signal.signal(signal.SIGTERM, _interrupt)
 
 
+def spin_until_interrupted(node_or_executor) -> None:
+    """Spin in short waits so SIGINT/SIGTERM are handled even when no message arrives."""
+    import rclpy
+    from rclpy.executors import Executor, SingleThreadedExecutor
+
+    executor = node_or_executor
+    if not isinstance(executor, Executor):
+        executor = SingleThreadedExecutor()
+        executor.add_node(node_or_executor)
+    while rclpy.ok():
+        executor.spin_once(timeout_sec=0.2)
+
+
 def run_node(factory: Callable[[], Any], args=None) -> int:
     """Init rclpy, build the node, spin until Ctrl-C or SIGTERM; refuse bad parameters cleanly."""
     import sys
@@ -131,7 +144,7 @@ def run_node(factory: Callable[[], Any], args=None) -> int:
     node = None
     try:
         node = factory()
-        rclpy.spin(node)
+        spin_until_interrupted(node)
     except ParameterValueError as exc:
         print(f'[FATAL] {exc}', file=sys.stderr, flush=True)
         return 2
