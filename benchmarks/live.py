@@ -62,6 +62,7 @@ WARMUP_S = 1.0
 STOP_GRACE_S = 2.0
 DRAIN_QUIET_S = 0.7
 NODES = ('driver', 'orientation', 'joint_angles')
+LAB_STEPS = ((2, 20.0), (4, 100.0), (16, 100.0))
 CLK_TCK = os.sysconf('SC_CLK_TCK')
 
 
@@ -268,9 +269,11 @@ class LiveRun:
     """Processes of one configuration; ``measure()`` returns the result dict."""
 
     def __init__(self, sensors: int, rate: float, duration: float, workdir: Path, env: dict,
-                 profile: bool = False):
+                 profile: bool = False, lab: bool = False):
         self.sensors, self.rate, self.duration = sensors, rate, duration
         self.profile = profile
+        self.lab = lab
+        self.nodes = ('lab',) if lab else NODES
         self.workdir, self.env = workdir, env
         self.names = sensor_names(sensors)
         self.procs: dict[str, subprocess.Popen] = {}
@@ -304,21 +307,25 @@ class LiveRun:
             raise RuntimeError(f'simulator gave no port:\n{self.log("simulator")}')
         self.port = port
         entries = [f'{nid}:{name}' for nid, name in self.names.items()]
-        self._popen('driver', node_cmd('wimu_ros.nodes.driver', dict(
-            source='serial', port=port, rate_hz=self.rate, sensors=entries,
-            expected_sensors=self.sensors)), stdout=subprocess.DEVNULL)
-        self._popen('orientation', node_cmd('wimu_ros.nodes.orientation', dict(
-            sensors=entries, rate_hz=self.rate, method='ecompass')), stdout=subprocess.DEVNULL)
-        self._popen('joint_angles', node_cmd('wimu_ros.nodes.joint_angles', dict(method='ecompass')),
-                    stdout=subprocess.DEVNULL)
+        driver = dict(source='serial', port=port, rate_hz=self.rate, sensors=entries,
+                      expected_sensors=self.sensors)
+        if self.lab:  # -p applies to all three nodes of the one process
+            self._popen('lab', node_cmd('wimu_ros.nodes.lab', dict(driver, method='ecompass')),
+                        stdout=subprocess.DEVNULL)
+        else:
+            self._popen('driver', node_cmd('wimu_ros.nodes.driver', driver), stdout=subprocess.DEVNULL)
+            self._popen('orientation', node_cmd('wimu_ros.nodes.orientation', dict(
+                sensors=entries, rate_hz=self.rate, method='ecompass')), stdout=subprocess.DEVNULL)
+            self._popen('joint_angles', node_cmd('wimu_ros.nodes.joint_angles', dict(method='ecompass')),
+                        stdout=subprocess.DEVNULL)
         monitor = Monitor(list(self.names.values()))
         deadline = time.monotonic() + timeout
-        while not (has_open(self.procs['driver'].pid, os.path.realpath(port)) and
-                   monitor.ready(list(self.names.values()))):
+        reader = self.procs[self.nodes[0]].pid
+        while not (has_open(reader, os.path.realpath(port)) and monitor.ready(list(self.names.values()))):
             self._check_alive()
             if time.monotonic() > deadline:
                 monitor.close()
-                raise RuntimeError(f'pipeline not ready after {timeout:.0f} s:\n{self.log("driver")}')
+                raise RuntimeError(f'pipeline not ready after {timeout:.0f} s:\n{self.log(self.nodes[0])}')
             time.sleep(0.1)
         time.sleep(1.5)  # let every pair of endpoints finish matching
         return monitor
@@ -334,7 +341,7 @@ class LiveRun:
         return res
 
     def _measure(self, monitor: Monitor) -> dict:
-        pids = {n: self.procs[n].pid for n in ('simulator',) + NODES}
+        pids = {n: self.procs[n].pid for n in ('simulator',) + self.nodes}
         rss_start = {n: memory_kib(pid)['VmRSS'] for n, pid in pids.items()}
         cpu0 = {n: cpu_seconds(pid) for n, pid in pids.items()}
         self_cpu0 = time.process_time()
@@ -377,7 +384,7 @@ class LiveRun:
             [str(spy), 'record', '--pid', str(pids[n]), '--duration', str(max(1, int(self.duration))),
              '--rate', '200', '--nonblocking', '--format', 'raw', '--output',
              str(self.workdir / f'{n}.spy')], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-            for n in NODES}
+            for n in self.nodes}
 
     def _profile_result(self, name: str, proc: subprocess.Popen) -> dict:
         try:
@@ -419,6 +426,7 @@ class LiveRun:
               and frames == ticks * self.sensors and joint['p99_ms'] < P99_LIMIT_MS)
         return {
             'sensors': self.sensors, 'rate_hz': self.rate, 'duration_s': self.duration,
+            'processes': 'lab' if self.lab else 'nodes',
             'samples_per_s': self.sensors * self.rate, 'window_s': wall, 'load_average': os.getloadavg(),
             'frames_written': frames, 'frames_expected': ticks * self.sensors,
             'overflow_bytes': written['overflow_bytes'], 'bytes_per_s': written['bytes_written'] / wall,
@@ -473,23 +481,38 @@ def bench_env() -> dict:
 
 
 def run_config(sensors: int, rate: float, duration: float, env: Optional[dict] = None,
-               profile: bool = False) -> dict:
-    """One configuration in a fresh set of processes (``profile``: py-spy on every node)."""
+               profile: bool = False, lab: bool = False) -> dict:
+    """One configuration in fresh processes (``profile``: py-spy on each; ``lab``: the one-process node)."""
     env = env or bench_env()
     with tempfile.TemporaryDirectory(prefix='wimu-bench-live-') as tmp:
-        return LiveRun(sensors, rate, duration, Path(tmp), env, profile).measure()
+        return LiveRun(sensors, rate, duration, Path(tmp), env, profile, lab).measure()
+
+
+def _attempt(sensors: int, rate: float, duration: float, env: dict, lab: bool = False) -> dict:
+    """run_config, with a failure to run reported as a row."""
+    what = 'lab node' if lab else 'three nodes'
+    print(f'live: {sensors} sensors x {rate:g} Hz, {what}, {duration:g} s ...', file=sys.stderr, flush=True)
+    try:
+        return run_config(sensors, rate, duration, env, lab=lab)
+    except RuntimeError as exc:
+        return {'sensors': sensors, 'rate_hz': rate, 'samples_per_s': sensors * rate,
+                'processes': 'lab' if lab else 'nodes', 'error': str(exc), 'passed': False}
 
 
 def run(quick: bool = False, duration: Optional[float] = None, steps=None,
-        profile: Optional[bool] = None) -> dict:
+        profile: Optional[bool] = None, lab_steps=None) -> dict:
     """The paper's configuration, then the scale steps; the largest passing one.
 
     A step at least as hard (sensors and rate) as one that failed is skipped,
     except the goal's. ``profile`` (default: when the goal was run and missed)
-    runs the goal's configuration once more with py-spy on every node.
+    runs the goal's configuration once more with py-spy on every node. Full
+    runs add LAB_STEPS with the ``lab`` node (all three in one process), what a
+    user might run instead; ``lab_steps`` overrides them.
     """
     env = bench_env()
     duration = duration or (3.0 if quick else 12.0)
+    if lab_steps is None:
+        lab_steps = () if quick or steps else LAB_STEPS
     steps = steps or ((PAPER,) if quick else SCALE_STEPS)
     runs: list[dict] = []
     failed: list[tuple[int, float]] = []
@@ -500,15 +523,11 @@ def run(quick: bool = False, duration: Optional[float] = None, steps=None,
                          'skipped': f'at least as hard as {harder[0][0]}x{harder[0][1]:g}, which failed',
                          'passed': False})
             continue
-        print(f'live: {sensors} sensors x {rate:g} Hz for {duration:g} s ...', file=sys.stderr, flush=True)
-        try:
-            r = run_config(sensors, rate, duration, env)
-        except RuntimeError as exc:
-            r = {'sensors': sensors, 'rate_hz': rate, 'samples_per_s': sensors * rate,
-                 'error': str(exc), 'passed': False}
+        r = _attempt(sensors, rate, duration, env)
         runs.append(r)
         if not r['passed']:
             failed.append((sensors, rate))
+    lab_runs = [_attempt(sensors, rate, duration, env, lab=True) for sensors, rate in lab_steps]
     passing = [r for r in runs if r['passed']]
     best = max(passing, key=lambda r: r['samples_per_s']) if passing else None
     goal = next((r for r in runs if (r['sensors'], r['rate_hz']) == GOAL and 'skipped' not in r), None)
@@ -520,32 +539,38 @@ def run(quick: bool = False, duration: Optional[float] = None, steps=None,
             prof = run_config(*GOAL, duration, env, profile=True).get('profile')
         except RuntimeError as exc:
             prof = {'error': str(exc)}
-    return {'runs': runs, 'domain_id': env['ROS_DOMAIN_ID'],
+    return {'runs': runs, 'lab_runs': lab_runs, 'domain_id': env['ROS_DOMAIN_ID'],
             'largest_passing': None if best is None else {'sensors': best['sensors'], 'rate_hz': best['rate_hz']},
             'goal': {'sensors': GOAL[0], 'rate_hz': GOAL[1], 'p99_limit_ms': P99_LIMIT_MS, 'met': met},
             'profile': prof}
 
 
+def _row(r: dict) -> str:
+    cfg = f"{r['sensors']}x{r['rate_hz']:g}"
+    if 'error' in r or 'skipped' in r:
+        why = f"error: {r['error'].splitlines()[0]}" if 'error' in r else f"skipped: {r['skipped']}"
+        return f"  {cfg:>9s}  {why}"
+    j, jw, i = r['latency']['joint_states'], r['from_write']['joint_states'], r['latency']['imu_data']
+    procs = ('lab',) if r.get('processes') == 'lab' else NODES
+    cpu = '/'.join(f"{r['cpu_percent'][n]:.0f}" for n in procs + ('monitor',))
+    peak = '/'.join(f"{r['memory_kib'][n]['peak'] / 1024:.0f}" for n in procs)
+    lost = f"{r['lost_driver']}/{r['lost_pipeline']}"
+    return (f"  {cfg:>9s} {lost:>9s} {j['p50_ms']:6.1f} /{j['p99_ms']:6.1f} /{j['max_ms']:6.1f} "
+            f"{jw['p50_ms']:6.1f} /{jw['p99_ms']:6.1f} {i['p99_ms']:12.1f} {cpu:>22s} {peak:>21s}   "
+            f"{'yes' if r['passed'] else 'NO'}")
+
+
 def table(res: dict) -> str:
-    lines = ['Live pipeline (driver, orientation, joint_angles: one process each, DDS localhost)',
-             f"  {'config':>9s} {'lost':>9s} {'joint latency ms':>20s} {'from write ms':>14s} "
-             f"{'imu/data ms':>12s} {'CPU % drv/ori/jnt/mon':>22s} {'peak MiB drv/ori/jnt':>21s}  pass",
-             f"  {'':>9s} {'drv/pipe':>9s} {'p50 / p99 / max':>20s} {'p50 / p99':>14s} {'p99':>12s}"]
-    for r in res['runs']:
-        cfg = f"{r['sensors']}x{r['rate_hz']:g}"
-        if 'error' in r or 'skipped' in r:
-            why = f"error: {r['error'].splitlines()[0]}" if 'error' in r else f"skipped: {r['skipped']}"
-            lines.append(f"  {cfg:>9s}  {why}")
-            continue
-        j, jw, i = r['latency']['joint_states'], r['from_write']['joint_states'], r['latency']['imu_data']
-        c, m = r['cpu_percent'], r['memory_kib']
-        lost = f"{r['lost_driver']}/{r['lost_pipeline']}"
-        lines.append(
-            f"  {cfg:>9s} {lost:>9s} {j['p50_ms']:6.1f} /{j['p99_ms']:6.1f} /{j['max_ms']:6.1f} "
-            f"{jw['p50_ms']:6.1f} /{jw['p99_ms']:6.1f} {i['p99_ms']:12.1f} "
-            f"{c['driver']:5.0f}/{c['orientation']:4.0f}/{c['joint_angles']:4.0f}/{c['monitor']:4.0f}     "
-            f"{m['driver']['peak'] / 1024:6.0f}/{m['orientation']['peak'] / 1024:5.0f}/"
-            f"{m['joint_angles']['peak'] / 1024:5.0f}   {'yes' if r['passed'] else 'NO'}")
+    head = [f"  {'config':>9s} {'lost':>9s} {'joint latency ms':>20s} {'from write ms':>14s} "
+            f"{'imu/data ms':>12s} {'CPU % {procs}/mon':>22s} {'peak MiB':>21s}  pass",
+            f"  {'':>9s} {'drv/pipe':>9s} {'p50 / p99 / max':>20s} {'p50 / p99':>14s} {'p99':>12s}"]
+    lines = ['Live pipeline: driver, orientation, joint_angles, one process each (DDS, localhost)',
+             head[0].replace('{procs}', 'drv/ori/jnt'), head[1]]
+    lines += [_row(r) for r in res['runs']]
+    if res.get('lab_runs'):
+        lines += ['  the same with the lab node (all three in one process):',
+                  head[0].replace('{procs}', 'lab'), head[1]]
+        lines += [_row(r) for r in res['lab_runs']]
     best = res['largest_passing']
     g = res['goal']
     largest = 'none' if best is None else f"{best['sensors']} x {best['rate_hz']:g} Hz"
@@ -566,6 +591,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument('--config', action='append', metavar='NxHZ',
                    help='run these configurations instead (repeatable, e.g. 16x100)')
     p.add_argument('--profile', action='store_true', help='also profile the goal configuration (py-spy)')
+    p.add_argument('--lab', action='append', metavar='NxHZ',
+                   help='configurations for the lab node (default with no --config: LAB_STEPS)')
     p.add_argument('--json', metavar='FILE', help='also write the result as JSON')
     p.add_argument('--writer', action='store_true', help=argparse.SUPPRESS)
     p.add_argument('--sensors', type=int, help=argparse.SUPPRESS)
@@ -574,13 +601,16 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.writer:
         return writer_main(args.sensors, args.rate, args.duration, args.out)
-    steps = None
-    if args.config:
+    def configs(option: str, values: Optional[list[str]]):
+        if not values:
+            return None
         try:
-            steps = [(int(c.split('x')[0]), float(c.split('x')[1])) for c in args.config]
+            return [(int(c.split('x')[0]), float(c.split('x')[1])) for c in values]
         except (ValueError, IndexError):
-            p.error(f'--config: expected NxHZ like 16x100, got {args.config}')
-    res = run(args.quick, args.duration, steps, True if args.profile else None)
+            p.error(f'--{option}: expected NxHZ like 16x100, got {values}')
+
+    res = run(args.quick, args.duration, configs('config', args.config), True if args.profile else None,
+              configs('lab', args.lab))
     print(table(res))
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=2) + '\n')

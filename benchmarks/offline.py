@@ -4,7 +4,8 @@
 1. ``wimu process`` (a child process, as a user runs it) on a simulated
    2-sensor 20 Hz bag of ``--minutes`` (60; quick 2): samples per second
    (both sensors' samples) and seconds per hour of such a recording, start-up
-   included. Peak RSS of the same run is reported by ``memory``.
+   included; once more writing MCAP instead of SQLite. Peak RSS of the
+   first run is reported by ``memory``.
 2. Orientation alone, side by side on the same data (a simulated 2-sensor
    20 Hz session with gyroscope, counts -> SI by the Shimmer2r defaults,
    ``--orientation-minutes``): the core's ``paper``, ``ecompass`` and
@@ -154,6 +155,11 @@ def run(quick: bool = False, minutes: Optional[float] = None, orientation_minute
                       'hours_per_s': hours_per_s, 'returncode': w['returncode'],
                       'error': w['stderr'] if w['returncode'] else ''}
         met = hours_per_s >= GOAL_HOURS_PER_S
+        print('offline: wimu process --storage mcap ...', file=sys.stderr, flush=True)
+        m = memory.wimu_process(memory.simulated_bag(folder, minutes), folder, ('--storage', 'mcap'))
+        throughput['mcap_output'] = {'seconds': m['seconds'], 'returncode': m['returncode'],
+                                     'seconds_per_hour': 3600.0 / (minutes * 60.0) * m['seconds'],
+                                     'peak_rss_kib': m['peak_rss_kib']}
         prof = None
         if (not met if profile is None else profile) and w['returncode'] == 0:
             print('offline: profiling wimu process ...', file=sys.stderr, flush=True)
@@ -175,6 +181,9 @@ def table(res: dict) -> str:
         lines.append(f"  {w['seconds']:.1f} s: {w['samples_per_s']:,.0f} samples/s, "
                      f"{w['seconds_per_hour']:.1f} s per hour of recording "
                      f"(goal <= 1 s: {'met' if res['goal']['met'] else 'MISSED'})")
+        m = w.get('mcap_output')
+        if m and m['returncode'] == 0:
+            lines.append(f"  with --storage mcap: {m['seconds']:.1f} s, {m['seconds_per_hour']:.1f} s per hour")
     o = res['orientation']
     lines += [f"  orientation alone, same data ({o['samples']} samples, 2 sensors x {o['minutes']:g} min):",
               f"    {'method':<34s} {'samples/s':>12s} {'s per hour':>11s}"]
