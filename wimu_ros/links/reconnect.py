@@ -39,6 +39,7 @@ class ReconnectingReader:
         self.reconnects = 0
         self.failures = 0
         self.bytes_read = 0
+        self.consumer_errors = 0
         self._connected = threading.Event()
         self._stop = threading.Event()
         self._thread: Optional[threading.Thread] = None
@@ -126,7 +127,7 @@ class ReconnectingReader:
                     data = self._read()
                     if data:
                         self.bytes_read += len(data)
-                        self.on_bytes(data, time.time())
+                        self._deliver(data, time.time())
             except (OSError, EOFError) as exc:
                 if self._stop.is_set():
                     break
@@ -139,6 +140,17 @@ class ReconnectingReader:
                     self._safe_close()
             self._stop.wait(delay)
             delay = min(delay * 2, self.backoff_max)
+
+
+    def _deliver(self, data: bytes, rx_time: float) -> None:
+        """Hand bytes to the consumer; its failure is logged, never ends the link."""
+        try:
+            self.on_bytes(data, rx_time)
+        except Exception as exc:  # noqa: BLE001 - the link must outlive a consumer bug
+            self.consumer_errors += 1
+            level = 'error' if self.consumer_errors == 1 else 'debug'
+            self.log(level, f'{self.describe()}: consumer failed on {len(data)} bytes: '
+                     f'{type(exc).__name__}: {exc} (link kept; further ones at debug level)')
 
 
 def _why(exc: BaseException) -> str:

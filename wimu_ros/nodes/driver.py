@@ -12,6 +12,7 @@ link failed.
 """
 from __future__ import annotations
 
+import queue
 import threading
 import time
 
@@ -84,6 +85,52 @@ def load_calibrations(cfg: dict, sensors: dict[int, str], log) -> dict:
     return out
 
 
+class RawBagThread:
+    """Writes the raw packets to a bag from a thread of its own.
+
+    The bag (sqlite3) must be used from the thread that opened it, and a slow
+    disk must never hold up the link; readings queue up here.
+    """
+
+    def __init__(self, path: str, log):
+        from wimu_ros.bag.writer import RawPacketBag
+
+        self.queue: queue.Queue = queue.Queue()
+        self.error = None
+        self.written = 0
+        opened = threading.Event()
+
+        def run():
+            try:
+                bag = RawPacketBag(path)
+            except Exception as exc:  # noqa: BLE001 - reported below, the node goes on
+                self.error = exc
+                opened.set()
+                return
+            opened.set()
+            while True:
+                item = self.queue.get()
+                if item is None:
+                    break
+                bag.write(item)
+                self.written += 1
+            bag.close()
+
+        self.thread = threading.Thread(target=run, name='wimu-raw-bag', daemon=True)
+        self.thread.start()
+        opened.wait(10.0)
+        if self.error is not None:
+            raise ParameterValueError(f"parameter 'raw_bag' = {path!r}: {self.error}")
+        log.info(f'writing raw packets to {path}')
+
+    def put(self, reading) -> None:
+        self.queue.put(reading)
+
+    def close(self) -> None:
+        self.queue.put(None)
+        self.thread.join(timeout=30.0)
+
+
 class DriverNode(Node):
     def __init__(self, **kwargs):
         super().__init__('wimu_driver', **kwargs)
@@ -108,19 +155,23 @@ class DriverNode(Node):
             self._sensor_pubs(name)
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self.create_timer(1.0, self.publish_diagnostics)
-        self.raw_writer = None
-        if cfg['raw_bag']:
-            from wimu_ros.bag.writer import RawPacketBag
-            self.raw_writer = RawPacketBag(cfg['raw_bag'])
+        self.raw_writer = RawBagThread(cfg['raw_bag'], self.get_logger()) if cfg['raw_bag'] else None
         self.published = 0
         self.link = self._make_link()
         self.link.start()
 
     # -------------------------------------------------------------- wiring
     def _log(self, level: str, msg: str) -> None:
+        # rclpy wants one severity per call site: one line per level
         logger = self.get_logger()
-        {'debug': logger.debug, 'info': logger.info, 'warn': logger.warning,
-         'warning': logger.warning, 'error': logger.error}.get(level, logger.info)(msg)
+        if level == 'debug':
+            logger.debug(msg)
+        elif level in ('warn', 'warning'):
+            logger.warning(msg)
+        elif level == 'error':
+            logger.error(msg)
+        else:
+            logger.info(msg)
 
     def _sensor_pubs(self, name: str) -> tuple:
         pubs = self.pubs.get(name)
@@ -183,7 +234,7 @@ class DriverNode(Node):
                 a.x, a.y, a.z = (float(v) for v in r.accel)
             pub_imu.publish(imu)
             if self.raw_writer is not None and r.sample_index == 0:
-                self.raw_writer.write(r)
+                self.raw_writer.put(r)
             self.published += 1
 
     # -------------------------------------------------------------- health
