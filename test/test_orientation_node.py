@@ -1,0 +1,76 @@
+"""The orientation node in its own process reads any REP 145 IMU namespace
+(`prefixes`), pairs data_raw with mag by stamp, and publishes the exact
+orientation of a sensor held still in a known attitude."""
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from wimu_ros.core import frames
+
+TRUE = dict(pitch=np.radians(70.0), yaw=np.radians(-35.0), roll=np.radians(20.0))
+
+
+def test_orientation_node_on_a_foreign_imu_namespace(ros_env, tmp_path):
+    import rclpy
+    from geometry_msgs.msg import Vector3Stamped
+    from sensor_msgs.msg import Imu, MagneticField
+
+    R = frames.rotation_from_angles(**TRUE)
+    accel = R.T @ np.array([0.0, 0.0, frames.G0])            # specific force, sensor frame
+    mag = R.T @ frames.earth_field(np.radians(60.0), 48e-6)  # tesla, sensor frame
+
+    log = open(tmp_path / 'orientation.log', 'w')
+    proc = subprocess.Popen([sys.executable, '-m', 'wimu_ros.nodes.orientation', '--ros-args',
+                             '-p', "prefixes:=['/']", '-p', 'method:=ecompass'],
+                            env=ros_env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    rclpy.init()
+    node = rclpy.create_node('foreign_imu')
+    out, rpy = [], []
+    node.create_subscription(Imu, '/imu/data', out.append, 100)
+    node.create_subscription(Vector3Stamped, '/rpy', rpy.append, 100)
+    pub_imu = node.create_publisher(Imu, '/imu/data_raw', 100)
+    pub_mag = node.create_publisher(MagneticField, '/imu/mag', 100)
+    try:
+        deadline = time.monotonic() + 30
+        while (node.count_subscribers('/imu/data_raw') == 0 or node.count_subscribers('/imu/mag') == 0
+               or node.count_publishers('/imu/data') == 0 or node.count_publishers('/rpy') == 0):
+            assert time.monotonic() < deadline and proc.poll() is None, (tmp_path / 'orientation.log').read_text()
+            rclpy.spin_once(node, timeout_sec=0.05)
+        time.sleep(0.5)
+        for k in range(30):
+            stamp = node.get_clock().now().to_msg()
+            m = MagneticField()
+            m.header.stamp, m.header.frame_id = stamp, 'other_imu'
+            m.magnetic_field.x, m.magnetic_field.y, m.magnetic_field.z = (float(v) for v in mag)
+            i = Imu()
+            i.header.stamp, i.header.frame_id = stamp, 'other_imu'
+            i.orientation_covariance[0] = -1.0
+            i.angular_velocity_covariance[0] = -1.0
+            i.linear_acceleration.x, i.linear_acceleration.y, i.linear_acceleration.z = (float(v) for v in accel)
+            # alternate which topic goes first: pairing is by stamp, not by order
+            for msg, pub in ((i, pub_imu), (m, pub_mag))[::(1 if k % 2 else -1)]:
+                pub.publish(msg)
+            rclpy.spin_once(node, timeout_sec=0.02)
+        deadline = time.monotonic() + 10
+        while len(out) < 30 and time.monotonic() < deadline:
+            rclpy.spin_once(node, timeout_sec=0.05)
+    finally:
+        node.destroy_node()
+        rclpy.shutdown()
+        os.killpg(proc.pid, signal.SIGINT)
+        code = proc.wait(timeout=15)
+    assert code == 0
+    assert len(out) == 30 and len(rpy) == 30, (len(out), len(rpy), (tmp_path / "orientation.log").read_text())
+    last = out[-1]
+    assert last.header.frame_id == 'other_imu'
+    assert last.orientation_covariance[0] > 0
+    q = [last.orientation.x, last.orientation.y, last.orientation.z, last.orientation.w]
+    err = Rotation.from_matrix(R).inv() * Rotation.from_quat(q)
+    assert err.magnitude() < 1e-6
+    v = rpy[-1].vector
+    np.testing.assert_allclose([v.x, v.y, v.z], [TRUE['pitch'], TRUE['yaw'], TRUE['roll']], atol=1e-6)
