@@ -57,7 +57,7 @@ def test_orientation_node_on_a_foreign_imu_namespace(ros_env, tmp_path):
                 pub.publish(msg)
             rclpy.spin_once(node, timeout_sec=0.02)
         deadline = time.monotonic() + 10
-        while len(out) < 30 and time.monotonic() < deadline:
+        while (len(out) < 30 or len(rpy) < 30) and time.monotonic() < deadline:
             rclpy.spin_once(node, timeout_sec=0.05)
     finally:
         node.destroy_node()
