@@ -1,0 +1,454 @@
+"""`wimu soak`: a long run of the live pipeline with injected link faults, then a check.
+
+A simulated network (``--sensors`` x ``--rate`` Hz, free arm motion) is written
+to a pseudo-terminal with faults: garbage bursts, bad-CRC frames, dropped
+frames, two link silences (the writer pauses, the port stays open) and, half
+way, the port is hung up and a new pty appears under the same path (a base
+station unplugged and plugged in again; the path is a symlink, as udev's
+/dev/serial/by-id names are). driver (serial, on that path), orientation,
+joint_angles and ``wimu record`` run as separate processes over DDS on this
+machine only. Every few seconds each process's VmRSS is sampled.
+
+At the end record is stopped with SIGINT and the checks are:
+- every good frame written was accepted by the driver (its shutdown summary),
+  the driver's lost and rejected counts equal the injected faults, and every
+  accepted sample is a /wimu/<sensor>/imu/data_raw message in the bag;
+- no process died before it was stopped, and each exited with status 0;
+- each process's RSS trend over the second half is below ``--max-rss-slope``.
+A report is printed; the exit status is 1 when a check fails.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import random
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterator, Optional
+
+from wimu_ros.core import framing, simulate
+from wimu_ros.core.soak_check import (DriverSummary, RssTrend, WrittenFrames, compare_counts,
+                                      parse_driver_summary, read_vmrss_kb, rss_trend)
+
+NODE_MODULES = {
+    'driver': 'wimu_ros.nodes.driver',
+    'orientation': 'wimu_ros.nodes.orientation',
+    'joint_angles': 'wimu_ros.nodes.joint_angles',
+}
+RECORD_TOPICS = ('/wimu/*/imu/data_raw', '/arm/joint_states', '/diagnostics')
+"""What the checks need; recording /wimu/*/imu/data too doubles the recorder's load."""
+START_TIMEOUT = 90.0
+STOP_TIMEOUT = 15.0
+CONSUMERS = ('joint_angles', 'orientation')
+"""Stopped one after the other, downstream first, so each still gets messages."""
+CONSUMER_STOP_BEFORE_END = 3.0
+"""Seconds of data still flowing when orientation and joint_angles get SIGINT."""
+DRAIN_S = 2.0
+PAYLOAD_OFFSET = 2 + framing.AM_HEADER_LEN  # proto, dispatch, AM header
+
+
+def register(subparsers: argparse._SubParsersAction, name: str, help_text: str
+             ) -> argparse.ArgumentParser:
+    p = subparsers.add_parser(name, help=help_text, description=__doc__,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument('--minutes', type=float, default=30.0, help='simulated run time (default 30)')
+    p.add_argument('--sensors', type=int, default=8, help='number of sensors (default 8)')
+    p.add_argument('--rate', type=float, default=100.0, help='sample rate per sensor, Hz (default 100)')
+    p.add_argument('--fault-seed', type=int, default=1, help='seed of the simulation and its faults')
+    p.add_argument('--garbage-prob', type=float, default=0.002, help='garbage burst per frame')
+    p.add_argument('--bad-crc-prob', type=float, default=0.002, help='bad-CRC frame per frame')
+    p.add_argument('--drop-prob', type=float, default=0.002, help='dropped frame per frame')
+    p.add_argument('--outage', type=float, default=5.0, metavar='S',
+                   help='length of each link silence and of the hang-up (default 5 s)')
+    p.add_argument('--method', default='ecompass', choices=('paper', 'ecompass', 'fused'),
+                   help='orientation method (fused sends gyro packets)')
+    p.add_argument('--rss-interval', type=float, default=5.0, metavar='S',
+                   help='seconds between RSS samples (default 5)')
+    p.add_argument('--max-rss-slope', type=float, default=None, metavar='MB_PER_H',
+                   help='largest allowed RSS growth of a pipeline process over the second half '
+                   '(default 20 MB/h from 10 minutes on, 60 MB/h for shorter runs, which still settle)')
+    p.add_argument('--workdir', default=None,
+                   help='keep the bag and the process logs here (default: a temporary folder)')
+    p.set_defaults(func=run)
+    return p
+
+
+# ---------------------------------------------------------------- simulated wire
+Tick = tuple  # (t, bytes, [(kind, node_id, packet_number or None), ...])
+
+
+def packet_number(frame: bytes) -> int:
+    """Packet number of a simulated default WIMU frame (flags included)."""
+    body = framing.unescape(frame[1:-1])
+    if body is None or len(body) < PAYLOAD_OFFSET + 2:
+        raise ValueError(f'not a WIMU frame: {frame.hex()}')
+    return int.from_bytes(body[PAYLOAD_OFFSET:PAYLOAD_OFFSET + 2], 'big')
+
+
+def wire_ticks(sessions: Iterator[simulate.Session]) -> Iterator[Tick]:
+    """One item per sample instant: all its wire bytes and what each piece is."""
+    for session in sessions:
+        items = session.wire
+        i = 0
+        while i < len(items):
+            t = items[i].t
+            data = bytearray()
+            parts = []
+            while i < len(items) and items[i].t == t:
+                w = items[i]
+                data += w.data
+                parts.append((w.kind, w.node_id, packet_number(w.data) if w.kind == 'frame' else None))
+                i += 1
+            yield t, bytes(data), parts
+
+
+class TickFeed:
+    """Splits one endless tick stream into consecutive segments for successive ptys."""
+
+    def __init__(self, ticks: Iterator[Tick]):
+        self._ticks = ticks
+        self._held: Optional[Tick] = None
+
+    def until(self, t_end: float, stop: threading.Event) -> Iterator[Tick]:
+        """Ticks with t < t_end (the first later one is kept for the next segment)."""
+        while not stop.is_set():
+            tick = self._held if self._held is not None else next(self._ticks)
+            self._held = None
+            if tick[0] >= t_end:
+                self._held = tick
+                return
+            yield tick
+
+
+# ---------------------------------------------------------------- processes
+@dataclass
+class Proc:
+    name: str
+    popen: subprocess.Popen
+    log: Path
+    rss: list[tuple[float, int]] = field(default_factory=list)
+    died: Optional[int] = None
+
+    def text(self) -> str:
+        return self.log.read_text(errors='replace') if self.log.exists() else ''
+
+
+def ros_param(value: object) -> str:
+    if isinstance(value, bool):
+        return 'true' if value else 'false'
+    if isinstance(value, (list, tuple)):
+        return '[' + ','.join(f"'{v}'" for v in value) + ']'
+    return str(value)
+
+
+def soak_env() -> dict:
+    """DDS on this machine only, a domain of its own unless one is set."""
+    env = dict(os.environ)
+    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = env.get('ROS_AUTOMATIC_DISCOVERY_RANGE') or 'LOCALHOST'
+    env.setdefault('ROS_DOMAIN_ID', str(random.randint(10, 99)))
+    env['PYTHONUNBUFFERED'] = '1'
+    here = str(Path(__file__).resolve().parents[2])
+    env['PYTHONPATH'] = here + (os.pathsep + env['PYTHONPATH'] if env.get('PYTHONPATH') else '')
+    return env
+
+
+class Soak:
+    """One soak run: the processes, the simulated link, the RSS samples."""
+
+    def __init__(self, args: argparse.Namespace, workdir: Path, say: Callable[[str], None]):
+        self.args, self.workdir, self.say = args, workdir, say
+        self.env = soak_env()
+        self.duration = args.minutes * 60.0
+        self.sims = simulate.default_sensors(args.sensors, fast=False, seed=args.fault_seed)
+        self.names = {s.node_id: s.name for s in self.sims}
+        self.port = workdir / 'ttyWIMU'
+        self.bag = workdir / 'soak_bag'
+        self.procs: dict[str, Proc] = {}
+        self.written = WrittenFrames()
+        self.overflow_bytes = 0
+        self.t0 = time.monotonic()
+        self.stop = threading.Event()
+        T, o = self.duration, args.outage
+        self.pauses = ((0.25 * T, 0.25 * T + o), (0.75 * T, 0.75 * T + o))
+        self.hangup_at = 0.5 * T
+        faults = simulate.Faults(garbage_prob=args.garbage_prob, bad_crc_prob=args.bad_crc_prob,
+                                 drop_prob=args.drop_prob, outages=self.pauses)
+        sessions = simulate.stream_sessions('free', duration=10.0, rate_hz=args.rate, seed=args.fault_seed,
+                                            sensors=self.sims, gyro=args.method == 'fused', faults=faults)
+        self.feed = TickFeed(wire_ticks(sessions))
+        self.self_rss: list[tuple[float, int]] = []
+        self.codes: dict[str, int] = {}
+        self._consumers_due = threading.Event()
+
+    # ------------------------------------------------------------ processes
+    def start_proc(self, name: str, cmd: list[str]) -> Proc:
+        log = self.workdir / f'{name}.log'
+        with open(log, 'w') as fh:
+            popen = subprocess.Popen(cmd, env=self.env, stdout=fh, stderr=subprocess.STDOUT,
+                                     stdin=subprocess.DEVNULL, start_new_session=True)
+        proc = self.procs[name] = Proc(name, popen, log)
+        return proc
+
+    def start_node(self, name: str, params: dict) -> Proc:
+        cmd = [sys.executable, '-m', NODE_MODULES[name], '--ros-args']
+        for k, v in params.items():
+            cmd += ['-p', f'{k}:={ros_param(v)}']
+        return self.start_proc(name, cmd)
+
+    def wait_log(self, proc: Proc, texts: list[str], timeout: float = START_TIMEOUT, count: int = 1) -> None:
+        """Until each text appears ``count`` times in the process's log."""
+        end = time.monotonic() + timeout
+        while True:
+            log = proc.text()
+            missing = [t for t in texts if log.count(t) < count]
+            if not missing:
+                return
+            self.check_alive()
+            if time.monotonic() > end:
+                raise RuntimeError(f'{proc.name}: no {missing[0]!r} in its log after {timeout:.0f} s:\n'
+                                   + log[-3000:])
+            time.sleep(0.1)
+
+    def check_alive(self) -> None:
+        for p in self.procs.values():
+            if p.died is None and p.name not in self.codes and p.popen.poll() is not None:
+                p.died = p.popen.returncode
+                raise RuntimeError(f'{p.name} died (exit status {p.died}):\n{p.text()[-3000:]}')
+
+    def sample_rss(self) -> None:
+        now = time.monotonic() - self.t0
+        for p in self.procs.values():
+            try:
+                p.rss.append((now, read_vmrss_kb(Path(f'/proc/{p.popen.pid}/status').read_text())))
+            except (OSError, ValueError):
+                pass  # gone: check_alive reports it
+        self.self_rss.append((now, read_vmrss_kb(Path('/proc/self/status').read_text())))
+
+    def start_pipeline(self) -> None:
+        a = self.args
+        sensors = [f'{nid}:{name}' for nid, name in self.names.items()]
+        rec = self.start_proc('record', [sys.executable, '-m', 'wimu_ros.cli', 'record', str(self.bag),
+                                         '--topics', *RECORD_TOPICS])
+        self.wait_log(rec, ['recording to'])
+        self.start_node('orientation', dict(sensors=sensors, method=a.method, rate_hz=float(a.rate)))
+        self.start_node('joint_angles', dict(method=a.method))
+        self.start_node('driver', dict(source='serial', port=str(self.port), rate_hz=float(a.rate),
+                                       sensors=sensors, expected_sensors=len(sensors)))
+        want = [f'recording /wimu/{n}/imu/data_raw' for n in self.names.values()]
+        want.append('recording /arm/joint_states')
+        self.wait_log(rec, want)
+
+    # ------------------------------------------------------------ link
+    def connects(self) -> int:
+        """How often the driver has opened the port so far (from its log)."""
+        log = self.procs['driver'].text()
+        return log.count(': connected') + log.count(': link up again')
+
+    def run_segment(self, t_end: float, connects: int) -> None:
+        """A fresh pty under the port path; write ticks up to t_end once the driver is on it."""
+        from wimu_ros.links.pty_sim import PtySimulator
+
+        sim = PtySimulator(self.feed.until(t_end, self.stop), realtime=True, on_write=self.on_write)
+        try:
+            tmp = self.port.with_name(self.port.name + '.new')
+            tmp.unlink(missing_ok=True)
+            tmp.symlink_to(sim.port)
+            os.replace(tmp, self.port)
+            end = time.monotonic() + START_TIMEOUT
+            while self.connects() < connects:
+                self.check_alive()
+                if time.monotonic() > end:
+                    raise RuntimeError(f'driver did not open {self.port} within {START_TIMEOUT:.0f} s:\n'
+                                       + self.procs['driver'].text()[-3000:])
+                time.sleep(0.1)
+            sim.start()
+            self.say(f'  writing {sim.port} until t = {t_end:.0f} s')
+            next_rss = 0.0
+            while not sim.wait(0.2):
+                if self._consumers_due.is_set() and not self.codes:
+                    for n in CONSUMERS:
+                        self.stop_procs((n,))
+                if time.monotonic() >= next_rss:
+                    self.sample_rss()
+                    next_rss = time.monotonic() + self.args.rss_interval
+                self.check_alive()
+            if sim.error is not None:
+                raise RuntimeError(f'pty simulator failed: {sim.error!r}')
+            time.sleep(DRAIN_S)  # let the driver read what is in the pty before it is hung up
+        finally:
+            self.overflow_bytes += sim.overflow_bytes
+            self.port.unlink(missing_ok=True)
+            sim.stop()
+
+    def on_write(self, tick: Tick) -> None:
+        if tick[0] >= self.duration - CONSUMER_STOP_BEFORE_END:
+            self._consumers_due.set()
+        for kind, node_id, number in tick[2]:
+            if kind == 'frame':
+                self.written.add_good(node_id, number)
+            else:
+                self.written.add_bad()
+
+    def run(self) -> None:
+        self.say(f'soak: {self.args.sensors} sensors x {self.args.rate:g} Hz for {self.duration:.0f} s, '
+                 f'ROS_DOMAIN_ID={self.env["ROS_DOMAIN_ID"]}, work folder {self.workdir}')
+        self.start_pipeline()
+        self.say(f'  pipeline up after {time.monotonic() - self.t0:.1f} s; link silences at '
+                 + ', '.join(f'{a:.0f}-{b:.0f} s' for a, b in self.pauses)
+                 + f', hang-up at {self.hangup_at:.0f} s')
+        self.run_segment(self.hangup_at, 1)
+        self.wait_log(self.procs['driver'], ['link lost'])
+        self.say(f'  port hung up; back in {self.args.outage:g} s')
+        time.sleep(self.args.outage)
+        self.run_segment(self.duration, 2)
+
+    def stop_procs(self, names: tuple[str, ...]) -> None:
+        """SIGINT to each (not yet stopped) process, then wait; exit codes into ``codes``."""
+        names = tuple(n for n in names if n in self.procs and n not in self.codes)
+        for n in names:
+            p = self.procs[n]
+            if p.popen.poll() is None:
+                os.killpg(p.popen.pid, signal.SIGINT)
+        for n in names:
+            p = self.procs[n]
+            try:
+                self.codes[n] = p.popen.wait(timeout=STOP_TIMEOUT)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.popen.pid, signal.SIGKILL)
+                self.codes[n] = p.popen.wait()
+                self.say(f'  {n} ignored SIGINT for {STOP_TIMEOUT:.0f} s: killed')
+
+    def shutdown(self) -> dict[str, int]:
+        """SIGINT the consumers (if not yet), then the driver (summary), then record; exit codes.
+
+        orientation and joint_angles are normally stopped while data still flows
+        (``CONSUMER_STOP_BEFORE_END``): their executors have no timer, so an idle
+        one only sees the signal with its next message.
+        """
+        for name in (*CONSUMERS, 'driver', 'record'):
+            self.stop_procs((name,))
+        return dict(self.codes)
+
+
+# ---------------------------------------------------------------- report
+def bag_topic_counts(path: Path) -> dict[str, int]:
+    from wimu_ros.bag.reader import BagReader
+
+    with BagReader(path) as reader:
+        return {name: info.count for name, info in reader.topics.items()}
+
+
+def trend_lines(soak: Soak, limit: float) -> tuple[list[str], list[str]]:
+    lines, problems = [], []
+    series = {p.name: p.rss for p in soak.procs.values()}
+    series['soak (simulator)'] = soak.self_rss
+    for name, samples in series.items():
+        harness = name.startswith('soak')
+        try:
+            tr: RssTrend = rss_trend([s[0] for s in samples], [s[1] for s in samples])
+        except ValueError as exc:
+            problems.append(f'RSS of {name}: {exc}')
+            continue
+        ok = harness or tr.slope_mb_per_h <= limit
+        lines.append(f'  {name:<18} {tr.start_mb:7.1f} -> {tr.end_mb:7.1f} MB (peak {tr.peak_mb:.1f}), '
+                     f'second-half trend {tr.slope_mb_per_h:+8.1f} MB/h over {tr.samples} samples'
+                     + ('  (harness, not checked)' if harness else '' if ok else f'  > {limit:g} MB/h'))
+        if not ok:
+            problems.append(f'RSS of {name} grows {tr.slope_mb_per_h:.1f} MB/h (limit {limit:g})')
+    return lines, problems
+
+
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
+
+
+def run(args: argparse.Namespace) -> int:
+    for what, v in (('--minutes', args.minutes), ('--rate', args.rate), ('--rss-interval', args.rss_interval),
+                    ('--outage', args.outage)):
+        if not v > 0:
+            print(f'wimu soak: {what} must be positive, got {v}', file=sys.stderr)
+            return 2
+    if not 2 <= args.sensors <= 64:
+        print(f'wimu soak: --sensors must be 2..64, got {args.sensors}', file=sys.stderr)
+        return 2
+    if args.outage * 4 >= args.minutes * 60:
+        print(f'wimu soak: --outage {args.outage:g} s is too long for {args.minutes:g} minutes', file=sys.stderr)
+        return 2
+
+    def say(text: str) -> None:
+        print(text, flush=True)
+
+    with tempfile.TemporaryDirectory(prefix='wimu-soak-') as tmp:
+        workdir = Path(args.workdir) if args.workdir else Path(tmp)
+        workdir.mkdir(parents=True, exist_ok=True)
+        soak = Soak(args, workdir, say)
+        problems: list[str] = []
+        previous = signal.signal(signal.SIGTERM, _interrupt)
+        try:
+            soak.run()
+        except RuntimeError as exc:
+            problems.append(str(exc))
+        except KeyboardInterrupt:
+            problems.append('interrupted')
+        finally:
+            soak.stop.set()
+            codes = soak.shutdown()
+            signal.signal(signal.SIGTERM, previous)
+        return report(soak, codes, problems, say)
+
+
+def report(soak: Soak, codes: dict[str, int], problems: list[str], say: Callable[[str], None]) -> int:
+    a = soak.args
+    say(f'soak report ({time.monotonic() - soak.t0:.0f} s wall clock)')
+    w = soak.written
+    say(f'  simulator: {sum(w.good.values())} good frames written, {w.bad} bad items '
+        f'(garbage or bad CRC), {sum(w.lost.values())} frames never sent (dropped or silenced), '
+        f'{soak.overflow_bytes} bytes not taken by the reader')
+    if soak.overflow_bytes:
+        problems.append(f'{soak.overflow_bytes} bytes did not fit into the pty (driver not reading)')
+    for name, code in codes.items():
+        if code != 0:
+            problems.append(f'{name} exited with status {code}:\n' + soak.procs[name].text()[-2000:])
+    summary: Optional[DriverSummary] = None
+    if 'driver' in soak.procs:
+        try:
+            summary = parse_driver_summary(soak.procs['driver'].text())
+            say(f'  driver: {summary.good_frames} good frames, link rejects {summary.link or "none"}')
+        except ValueError as exc:
+            problems.append(f'driver: {exc}')
+    counts: dict[str, int] = {}
+    if soak.bag.exists():
+        try:
+            counts = bag_topic_counts(soak.bag)
+        except ValueError as exc:
+            problems.append(str(exc))
+    else:
+        problems.append(f'no bag at {soak.bag}')
+    if summary is not None and counts:
+        for nid, name in soak.names.items():
+            drv = summary.sensors.get(name)
+            say(f'  {name:<14} written {w.good.get(nid, 0):7d}  driver {drv.samples if drv else "-":>7}  '
+                f'bag {counts.get(f"/wimu/{name}/imu/data_raw", 0):7d}  lost {drv.lost if drv else "-"}')
+        say(f'  /arm/joint_states in the bag: {counts.get("/arm/joint_states", 0)}')
+        problems += compare_counts(w, summary, counts, soak.names)
+        if counts.get('/arm/joint_states', 0) == 0:
+            problems.append('no /arm/joint_states in the bag')
+    say('  RSS (VmRSS):')
+    limit = a.max_rss_slope if a.max_rss_slope is not None else 20.0 if a.minutes >= 10 else 60.0
+    lines, rss_problems = trend_lines(soak, limit)
+    for line in lines:
+        say(line)
+    problems += rss_problems
+    if problems:
+        say('FAIL:')
+        for p in problems:
+            say('  - ' + p)
+        return 1
+    say('PASS: every good frame is in the bag, memory flat, no process died')
+    return 0
