@@ -8,18 +8,34 @@ sensor with the newest of the other, compared with the simulator's truth
 interpolated at the estimate stamps. ``paper`` and ``ecompass`` get
 accel + mag packets (AM 0x80), ``fused`` accel + mag + gyro (AM 0x81).
 
+Settings (printed with the tables):
+
+- joint outputs only from simultaneous samples of the two sensors: the
+  joint_angles node's ``max_skew`` set to half a sample period (the node's
+  default 0 pairs each upper-arm sample with the previous forearm one:
+  1.8 deg on the elbow at 100 Hz fast, 0.4 on slow pronation);
+- ``fused`` with the ``shimmer`` preset (``core.orientation.FUSED_PRESETS``):
+  the simulated gyro, like the Shimmer2r's analog one, is sampled at the
+  instant, so VQF gets the trapezoid mean of consecutive samples;
+- ``fused_posture`` (fast protocols): ``fused`` plus the sensor mounting
+  rotation estimated on the start rest (``core.pipeline.ReferencePosture``,
+  stamps POSTURE_WINDOW), as a lab does with a known reference pose. It
+  assumes the subject holds the start posture exactly.
+
 Experiments:
 
 - ``slow_20hz``: the paper's slow protocols (five sweeps, three full sweeps of
   20 s each, and the 120 s free motion) at 20 Hz;
 - ``fast_20hz`` / ``fast_100hz``: the same protocols fast (peak joint rate
   360 deg/s, specific force up to about 2 g; 6 g accelerometer range), for
-  FAST_DURATION s each, at 20 and 100 Hz;
+  FAST_DURATION s each, at 20 and 100 Hz; each starts with the sensors at rest
+  in the start posture for ``simulate.START_REST['fast']`` s, as a lab
+  recording does, and speeds up over ``simulate.START_BLEND`` s;
 - ``disturbed_20hz``: the slow protocols with a magnetic dipole near the
   forearm sensor from 20 s to 40 s (only the forearm sensor feels it).
 
-The first ``--warmup`` seconds of each run are not scored (the fast protocols
-start at full angular acceleration, with no rest for the filters to settle).
+Scored: every estimate after the start rest (fast) or from the first sample
+(slow); ``--warmup`` overrides.
 Per run: the RMSE of each DoF and their average; the ``swept`` value is the
 RMSE of the protocol's swept DoF. Tables per experiment: rows = method,
 columns = the five DoF RMSE averaged over the experiment's protocols (deg).
@@ -45,13 +61,18 @@ sys.path.insert(0, str(REPO))
 
 from wimu_ros.core import simulate  # noqa: E402
 from wimu_ros.core.arm import JOINT_SUFFIXES  # noqa: E402
-from wimu_ros.core.pipeline import evaluate_session, run_core_pipeline  # noqa: E402
+from wimu_ros.core.pipeline import ReferencePosture, evaluate_session, run_core_pipeline  # noqa: E402
 
 METHODS = ('paper', 'ecompass', 'fused')
+FAST_METHODS = METHODS + ('fused_posture',)
 PROTOCOLS = simulate.SWEEP_PROTOCOLS + ('free',)
 DOF_LABELS = ('elevation', 'direction', 'rotation', 'flexion', 'forearm rot.')
 FAST_DURATION = 30.0
-WARMUP = 10.0
+FUSED_PARAMS = {'preset': 'shimmer'}
+SKEW_PERIODS = 0.5
+"""max_skew in sample periods (joint outputs from simultaneous samples only)."""
+POSTURE_WINDOW = (1.0, simulate.START_REST['fast'])
+"""Stamps (s) of the start rest used for the mounting alignment (the first second left to the filter)."""
 QUICK_DURATION = {'slow': 25.0, 'fast': 15.0}
 DISTURBANCE_WINDOW = (20.0, 40.0)
 DIPOLE_MOMENT = (0.0, 0.0, 0.2)
@@ -82,7 +103,14 @@ TARGETS = (
     # (experiment, method, limit deg per DoF, what)
     ('slow_20hz', 'ecompass', 2.0, 'ecompass under 2 deg per DoF on the slow protocols'),
     ('fast_100hz', 'fused', 1.5, 'fused under 1.5 deg per DoF on the fast protocols at 100 Hz'),
+    ('fast_100hz', 'fused_posture', 1.5,
+     'fused with start-posture mounting alignment under 1.5 deg per DoF on the fast protocols at 100 Hz'),
 )
+
+
+def default_warmup(speed: str) -> float:
+    """Seconds not scored by default: the start rest (fast), none (slow)."""
+    return simulate.START_REST[speed]
 
 
 def forearm_disturbance(protocol: str, speed: str) -> simulate.Disturbance:
@@ -96,12 +124,20 @@ def forearm_disturbance(protocol: str, speed: str) -> simulate.Disturbance:
 
 
 def run_one(exp: Experiment, protocol: str, method: str, seed: int, duration: Optional[float],
-            warmup: float, max_skew: Optional[float] = None) -> dict:
-    """One protocol and method: per-DoF RMSE (deg) after ``warmup`` seconds."""
+            warmup: Optional[float] = None, skew_periods: float = SKEW_PERIODS) -> dict:
+    """One protocol and method: per-DoF RMSE (deg) after ``warmup`` seconds
+    (default ``default_warmup``); ``skew_periods`` 0: every joint output (the node's default)."""
     dist = forearm_disturbance(protocol, exp.speed) if exp.disturbed else None
-    session = simulate.simulate_session(protocol, duration, exp.rate_hz, gyro=method == 'fused', seed=seed,
+    fused = method.startswith('fused')
+    session = simulate.simulate_session(protocol, duration, exp.rate_hz, gyro=fused, seed=seed,
                                         speed=exp.speed, disturbance=dist)
-    series = run_core_pipeline(session, method, max_skew=max_skew)
+    reference = None
+    if method == 'fused_posture':
+        reference = ReferencePosture(*POSTURE_WINDOW, tuple(float(a) for a in session.angles[0]))
+    series = run_core_pipeline(session, 'fused' if fused else method,
+                               max_skew=skew_periods / exp.rate_hz if skew_periods > 0 else None,
+                               method_params=FUSED_PARAMS if fused else None, reference=reference)
+    warmup = default_warmup(exp.speed) if warmup is None else warmup
     ev = evaluate_session(series, session, skip=warmup)
     rmse = [float(np.degrees(d.stats.rmse)) for d in ev.dofs]
     swept = simulate.SWEEPS[protocol][0] if protocol in simulate.SWEEPS else None
@@ -112,16 +148,19 @@ def run_one(exp: Experiment, protocol: str, method: str, seed: int, duration: Op
             'swept_rmse_deg': None if swept is None else rmse[swept]}
 
 
-def run_experiment(exp: Experiment, seed: int = 1, quick: bool = False, warmup: float = WARMUP,
-                   protocols: tuple[str, ...] = PROTOCOLS, methods: tuple[str, ...] = METHODS,
-                   max_skew: Optional[float] = None, progress=None) -> dict:
-    """All protocols x methods of one experiment, with per-method means over the protocols."""
+def run_experiment(exp: Experiment, seed: int = 1, quick: bool = False, warmup: Optional[float] = None,
+                   protocols: tuple[str, ...] = PROTOCOLS, methods: Optional[tuple[str, ...]] = None,
+                   skew_periods: float = SKEW_PERIODS, progress=None) -> dict:
+    """All protocols x methods (default: FAST_METHODS on fast, METHODS on slow) of one
+    experiment, with per-method means over the protocols."""
     duration = QUICK_DURATION[exp.speed] if quick else exp.duration
+    if methods is None:
+        methods = FAST_METHODS if exp.speed == 'fast' else METHODS
     runs = []
     for protocol in protocols:
         for method in methods:
             t0 = time.perf_counter()
-            runs.append(run_one(exp, protocol, method, seed, duration, warmup, max_skew))
+            runs.append(run_one(exp, protocol, method, seed, duration, warmup, skew_periods))
             if progress:
                 r = runs[-1]
                 progress(f'{exp.name} {protocol:10s} {method:8s} avg {r["average_deg"]:6.2f} deg '
@@ -132,7 +171,8 @@ def run_experiment(exp: Experiment, seed: int = 1, quick: bool = False, warmup: 
         table[method] = {'rmse_deg': rows.mean(axis=0).tolist(), 'max_rmse_deg': rows.max(axis=0).tolist(),
                          'average_deg': float(rows.mean())}
     return {'name': exp.name, 'title': exp.title, 'speed': exp.speed, 'rate_hz': exp.rate_hz,
-            'disturbed': exp.disturbed, 'runs': runs, 'table': table}
+            'disturbed': exp.disturbed, 'warmup_s': default_warmup(exp.speed) if warmup is None else warmup,
+            'max_skew_s': skew_periods / exp.rate_hz if skew_periods > 0 else None, 'runs': runs, 'table': table}
 
 
 def check_targets(results: dict[str, dict]) -> list[dict]:
@@ -153,13 +193,21 @@ def format_table(result: dict, markdown: bool) -> str:
     rows = [[m, *(f'{v:.2f}' for v in t['rmse_deg']), f'{t["average_deg"]:.2f}']
             for m, t in result['table'].items()]
     if markdown:
-        lines = [f'**{result["title"]}** (RMSE, deg, mean over protocols)', '',
+        lines = [f'**{result["title"]}** (RMSE, deg, mean over protocols; {settings_text(result)})', '',
                  '| ' + ' | '.join(head) + ' |', '|' + '---|' * len(head)]
         lines += ['| ' + ' | '.join(r) + ' |' for r in rows]
         return '\n'.join(lines) + '\n'
     widths = [max(len(str(r[i])) for r in [head] + rows) for i in range(len(head))]
     fmt = lambda r: '  '.join(str(c).rjust(w) for c, w in zip(r, widths))  # noqa: E731
-    return '\n'.join([f'{result["title"]} (RMSE deg, mean over protocols)', fmt(head), *map(fmt, rows)]) + '\n'
+    return '\n'.join([f'{result["title"]} (RMSE deg, mean over protocols; {settings_text(result)})',
+                      fmt(head), *map(fmt, rows)]) + '\n'
+
+
+def settings_text(result: dict) -> str:
+    """The run settings one table rests on, in words."""
+    skew = result['max_skew_s']
+    pairing = 'every joint output' if skew is None else f'max_skew {skew * 1e3:g} ms'
+    return f'{pairing}, first {result["warmup_s"]:g} s not scored'
 
 
 def format_protocols(result: dict, markdown: bool) -> str:
@@ -191,10 +239,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--experiments', default=','.join(e.name for e in EXPERIMENTS),
                         help='comma-separated subset of: ' + ', '.join(e.name for e in EXPERIMENTS))
     parser.add_argument('--seed', type=int, default=1)
-    parser.add_argument('--warmup', type=float, default=WARMUP, help='seconds not scored at the start')
-    parser.add_argument('--max-skew', type=float, default=None,
-                        help='leave out joint outputs whose two sensor samples are further apart (s); '
-                             'default: every output, as the joint_angles node')
+    parser.add_argument('--warmup', type=float, default=None,
+                        help='seconds not scored at the start (default: the fast protocols\' start rest, '
+                             'none on the slow ones)')
+    parser.add_argument('--skew-periods', type=float, default=SKEW_PERIODS,
+                        help='leave out joint outputs whose two sensor samples are further apart than this '
+                             f'many sample periods (default {SKEW_PERIODS}; 0: every output, the node default)')
     args = parser.parse_args(argv)
     wanted = [w for w in args.experiments.split(',') if w]
     known = {e.name: e for e in EXPERIMENTS}
@@ -205,15 +255,18 @@ def main(argv: list[str] | None = None) -> int:
     results = {}
     for name in wanted:
         results[name] = run_experiment(known[name], args.seed, args.quick, args.warmup,
-                                       max_skew=args.max_skew, progress=progress)
+                                       skew_periods=args.skew_periods, progress=progress)
         print(format_table(results[name], args.markdown))
         print(format_protocols(results[name], args.markdown))
     targets = check_targets(results)
+    print(f'fused: {FUSED_PARAMS}; fused_posture: mounting alignment on stamps {POSTURE_WINDOW} s '
+          '(start posture assumed held exactly)\n')
     for t in targets:
         print(f'{"met   " if t["met"] else "MISSED"} {t["what"]}: worst {t["worst_deg"]:.2f} deg')
     if args.json:
         args.json.write_text(json.dumps({'seed': args.seed, 'quick': args.quick, 'warmup_s': args.warmup,
-                                         'max_skew_s': args.max_skew, 'experiments': results,
+                                         'skew_periods': args.skew_periods, 'fused_params': FUSED_PARAMS,
+                                         'posture_window_s': POSTURE_WINDOW, 'experiments': results,
                                          'targets': targets}, indent=1))
     return 0 if all(t['met'] for t in targets) else 1
 

@@ -6,7 +6,9 @@ from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from wimu_ros.core import frames
-from wimu_ros.core.orientation import METHODS, OrientationResult, make_method
+import vqf
+
+from wimu_ros.core.orientation import FUSED_PRESETS, METHODS, VQF_DEFAULTS, OrientationResult, make_method
 
 G0 = frames.G0
 INC = np.radians(41.0)
@@ -178,12 +180,13 @@ def noisy_stream(n, seed):
     return a, m, g, dt
 
 
-@pytest.mark.parametrize('name', METHODS)
-def test_batch_equals_streaming(name):
+@pytest.mark.parametrize('name,params', [(n, {}) for n in METHODS] + [('fused', {'preset': 'shimmer'}),
+                                                                    ('fused', {'preset': 'vqf'})])
+def test_batch_equals_streaming(name, params):
     a, m, g, dt = noisy_stream(400, 3)
-    s = make_method(name)
+    s = make_method(name, **params)
     rows = [s.update(a[i], m[i], g[i], dt[i]) for i in range(len(a))]
-    b = make_method(name)
+    b = make_method(name, **params)
     out1 = b.batch(a[:150], m[:150], g[:150], dt[:150])
     out2 = b.batch(a[150:], m[150:], g[150:], dt[150:])
     out = {k: np.concatenate([out1[k], out2[k]]) for k in out1}
@@ -238,6 +241,45 @@ def test_fused_variable_dt_integrates_gyro_exactly():
     truth = Rotation.from_rotvec(w * np.sum(dt))
     assert (Rotation.from_quat(out['quat'][-1]) * truth.inv()).magnitude() < 1e-9
     assert not out['valid'].any()
+
+
+@pytest.mark.parametrize('sampling,lead', [('instant', 0.0), ('interval', 0.5)])
+def test_fused_gyro_sampling_rule_on_a_rate_ramp(sampling, lead):
+    # rate w(t) = c t about a fixed axis, sampled at t_k = k dt: the true turn to
+    # t_n is c t_n^2 / 2. Trapezoid ('instant'): exact from the first interval on
+    # (the first sample alone gives 0). 'interval' takes each sample as its
+    # interval's mean: c dt^2 n (n + 1) / 2, half a sample ahead.
+    n, dt = 100, 0.01
+    c = np.array([0.0, 0.0, 2.0])
+    t = np.arange(n) * dt
+    f = make_method('fused', gyro_sampling=sampling)
+    out = f.batch(np.full((n, 3), np.nan), None, np.outer(t, c), dt)
+    angle = Rotation.from_quat(out['quat'][-1]).as_rotvec()[2]
+    k = n - 1
+    expected = 2.0 * dt ** 2 * (k * k / 2 + lead * k)
+    assert angle == pytest.approx(expected, abs=1e-9)
+
+
+def test_fused_parameters_presets_and_vqf_names():
+    assert make_method('fused').vqf_params == {'restThGyr': 1.0, 'magNewMinGyr': 5.0}
+    assert make_method('fused').gyro_sampling == 'interval'
+    shimmer = make_method('fused', preset='shimmer', restThGyr=0.5)
+    assert shimmer.gyro_sampling == 'instant' and shimmer.vqf_params == {'restThGyr': 0.5, 'magNewMinGyr': 5.0}
+    assert make_method('fused', preset='vqf', tau_acc=2.0).vqf_params == {'tauAcc': 2.0}
+    # the filter VQF runs with: the package's defaults but for the given ones
+    f = make_method('fused', preset='vqf', rest_th_gyr=0.25, magDistRejectionEnabled=False)
+    f.update(*readings(np.eye(3)), np.zeros(3), 0.01)
+    assert f._vqf.params == {**VQF_DEFAULTS, 'restThGyr': 0.25, 'magDistRejectionEnabled': False}
+    assert vqf.VQF(0.01).params == VQF_DEFAULTS and set(FUSED_PRESETS) == {'default', 'vqf', 'shimmer'}
+    for kw, match in [({'rest_th': 1.0}, "unknown parameter 'rest_th'.*rest_th_gyr"),
+                      ({'preset': 'fast'}, "unknown fused preset 'fast'"),
+                      ({'rest_th_gyr': 'x'}, 'rest_th_gyr must be a finite number'),
+                      ({'tau_mag': np.inf}, 'tau_mag must be a finite number'),
+                      ({'rest_bias_est_enabled': 1}, 'rest_bias_est_enabled must be true or false'),
+                      ({'gyro_sampling': 'mean'}, 'gyro_sampling must be one of interval, instant'),
+                      ({'tau_acc': 1.0, 'tauAcc': 2.0}, 'tauAcc given twice')]:
+        with pytest.raises(ValueError, match=match):
+            make_method('fused', **kw)
 
 
 def test_fused_without_gyro_falls_back_to_ecompass():

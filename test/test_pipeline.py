@@ -10,9 +10,10 @@ from scipy.spatial.transform import Rotation
 from wimu_ros.core import arm
 from wimu_ros.core.orientation import make_method
 from wimu_ros.core.pairing import DtRule
-from wimu_ros.core.pipeline import (JointSeries, PipelineError, evaluate_session, header_stamp,
-                                    run_core_pipeline, session_accel_range, session_readings)
-from wimu_ros.core.simulate import simulate_session
+from wimu_ros.core.pipeline import (JointSeries, PipelineError, ReferencePosture, evaluate_session, header_stamp,
+                                    mounting_rotation, orient_sensor, run_core_pipeline, session_accel_range,
+                                    session_readings)
+from wimu_ros.core.simulate import START_REST, simulate_session
 
 
 @pytest.fixture(scope='module')
@@ -20,9 +21,9 @@ def gyro_session():
     return simulate_session('free', duration=3.0, rate_hz=20.0, gyro=True, seed=3)
 
 
-def node_rule(readings, method: str, rate_hz: float, definition: str):
+def node_rule(readings, method: str, rate_hz: float, definition: str, **params):
     """The orientation and joint_angles nodes' callbacks, one sample at a time."""
-    methods = {name: make_method(method) for name in ('upper_arm', 'forearm')}
+    methods = {name: make_method(method, **params) for name in ('upper_arm', 'forearm')}
     dts = {name: DtRule(rate_hz) for name in methods}
     latest = {'upper_arm': None, 'forearm': None}
     t, out = [], []
@@ -43,11 +44,12 @@ def node_rule(readings, method: str, rate_hz: float, definition: str):
     return np.array(t), np.array(out).reshape(-1, 5)
 
 
-@pytest.mark.parametrize('method', ['paper', 'ecompass', 'fused'])
-def test_batch_pipeline_equals_the_nodes_one_sample_at_a_time(gyro_session, method):
+@pytest.mark.parametrize('method,params', [('paper', {}), ('ecompass', {}), ('fused', {}),
+                                           ('fused', {'preset': 'shimmer', 'rest_th_gyr': 0.5})])
+def test_batch_pipeline_equals_the_nodes_one_sample_at_a_time(gyro_session, method, params):
     readings = session_readings(gyro_session)
-    series = run_core_pipeline(gyro_session, method)
-    t, angles = node_rule(readings, method, 20.0, 'paper' if method == 'paper' else 'exact')
+    series = run_core_pipeline(gyro_session, method, method_params=params)
+    t, angles = node_rule(readings, method, 20.0, 'paper' if method == 'paper' else 'exact', **params)
     np.testing.assert_array_equal(series.t, t)
     np.testing.assert_allclose(series.angles, angles, rtol=0, atol=1e-12)
 
@@ -131,3 +133,36 @@ def test_bad_input_names_the_sensor_or_parameter(gyro_session):
         run_core_pipeline(gyro_session, 'paper', definition='dh')
     with pytest.raises(PipelineError, match="both 'forearm'"):
         run_core_pipeline(readings, 'paper', rate_hz=20.0, shoulder_sensor='forearm')
+
+
+def test_reference_posture_recovers_each_sensors_mounting_rotation():
+    """Sensors at rest in a known posture: the estimated mounting rotation is the
+    simulated misalignment M (readings = M @ segment-frame values, so R_segment =
+    R_sensor @ M), and removing it scores near zero."""
+    s = simulate_session('pronation', duration=START_REST['fast'], rate_hz=100.0, gyro=True, seed=4, speed='fast')
+    readings = session_readings(s)
+    ref = ReferencePosture(1.0, START_REST['fast'], tuple(s.angles[0]))
+    for sim, R_seg in zip(s.sensors, ref.segment_rotations()):
+        idx = np.array([k for k, r in enumerate(readings) if r.sensor == sim.name])
+        track = orient_sensor([readings[k] for k in idx], idx, 'fused', 100.0, method_params={'preset': 'shimmer'})
+        M = mounting_rotation(track, R_seg, ref.t0, ref.t1, sim.name)
+        off = Rotation.from_matrix(M.T @ sim.misalignment).magnitude()
+        assert np.degrees(off) < 0.2, (sim.name, np.degrees(off))  # M itself is 1 deg
+        assert np.degrees(Rotation.from_matrix(sim.misalignment).magnitude()) == pytest.approx(1.0)
+    plain = run_core_pipeline(s, 'fused', method_params={'preset': 'shimmer'}, max_skew=0.005)
+    aligned = run_core_pipeline(s, 'fused', method_params={'preset': 'shimmer'}, max_skew=0.005, reference=ref)
+    np.testing.assert_array_equal(aligned.t, plain.t)
+    err = [np.degrees(d.stats.rmse) for d in evaluate_session(aligned, s, skip=1.0).dofs]
+    assert max(err) < 0.15 < max(np.degrees(d.stats.rmse) for d in evaluate_session(plain, s, skip=1.0).dofs)
+
+
+def test_reference_posture_errors_name_the_problem(gyro_session):
+    good = ReferencePosture(0.0, 1.0, tuple(gyro_session.angles[0]))
+    with pytest.raises(PipelineError, match='exact or isb definition, not paper'):
+        run_core_pipeline(gyro_session, 'paper', reference=good)
+    with pytest.raises(PipelineError, match=r"sensor 'upper_arm': no valid orientation .* \[50.0, 60.0\) s"):
+        run_core_pipeline(gyro_session, 'fused', reference=ReferencePosture(50.0, 60.0, good.angles))
+    with pytest.raises(PipelineError, match='5 finite numbers'):
+        run_core_pipeline(gyro_session, 'fused', reference=ReferencePosture(0.0, 1.0, (0.0, np.nan, 0, 0, 0)))
+    with pytest.raises(ValueError, match="unknown parameter 'rest'"):
+        run_core_pipeline(gyro_session, 'fused', method_params={'rest': 1.0})

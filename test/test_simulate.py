@@ -98,7 +98,7 @@ def test_cycle_runs_every_sweep_smoothly_and_loops(speed):
     # one full sweep of each protocol in turn, exactly that protocol's trajectory
     begin = 0.0
     for name in sim.SWEEP_PROTOCOLS:
-        piece = sim.ArmTrajectory(name, speed)
+        piece = sim.ArmTrajectory(name, speed, start_rest=0.0)
         begin += sim.CYCLE_TRANSITION[speed]
         local = np.linspace(0.0, piece.period, 50, endpoint=False)
         np.testing.assert_allclose(traj.angles(begin + local), piece.angles(local), atol=1e-12)
@@ -125,7 +125,7 @@ def test_specific_force_at_rest_is_gravity_in_the_sensor_frame():
 
 def test_elevation_acceleration_matches_circular_motion():
     """Pure rotation about the shoulder: a_x = -r w^2, |a| = r sqrt(w^4 + w'^2)."""
-    traj = sim.ArmTrajectory('elevation', 'fast')
+    traj = sim.ArmTrajectory('elevation', 'fast', start_rest=0.0)
     arm = sim.Arm()
     t = np.linspace(0.0, traj.period, 200)
     R, _, omega, f = sim.segment_motion(traj, arm, 'upper_arm', t)
@@ -153,6 +153,35 @@ def test_gyro_integrates_back_to_the_rotation(name, speed):
             q = q * s
         err = (q.inv() * Rotation.from_matrix(R[-1])).magnitude()
         assert err < 1e-3 * DEG * len(t) * dt + 1e-4, (segment, np.degrees(err))
+
+
+@pytest.mark.parametrize('name', ['elevation', 'free'])
+def test_fast_protocols_start_at_rest_then_speed_up_smoothly(name):
+    rest, blend = sim.START_REST['fast'], sim.START_BLEND
+    traj = sim.ArmTrajectory(name, 'fast')
+    moving = sim.ArmTrajectory(name, 'fast', start_rest=0.0)
+    assert traj.start_rest == rest == 3.0 and sim.ArmTrajectory(name, 'slow').start_rest == 0.0
+    n_periods = 1 if name == 'free' else sim.SWEEPS_PER_SESSION
+    assert traj.default_duration == pytest.approx(rest + blend / 2 + n_periods * moving.period)
+    # held still at the start posture, then the same motion delayed by rest + blend / 2
+    t = np.arange(0.0, rest, 0.01)
+    np.testing.assert_array_equal(traj.angles(t), np.broadcast_to(moving.angles(0.0), (len(t), 5)))
+    later = np.linspace(rest + blend, traj.default_duration, 300)
+    np.testing.assert_allclose(traj.angles(later), moving.angles(later - rest - blend / 2), atol=1e-12)
+    # rate and acceleration rise from zero: no jump anywhere (gyro at rest reads 0)
+    s = sim.simulate_session(name, rest + 2 * blend, rate_hz=200.0, gyro=True, speed='fast')
+    for v in s.truth_si.values():
+        w = np.linalg.norm(v.gyro, axis=1)
+        assert np.all(w[s.t < rest] < 1e-9)
+        assert np.max(np.abs(np.diff(w))) < 0.25  # rad/s per 5 ms; full speed is 6.3 rad/s
+    dt = 1e-3
+    tt = np.arange(rest - 0.05, rest + 0.05, dt)
+    acc = np.diff(traj.angles(tt), 2, axis=0) / dt ** 2
+    assert np.abs(acc).max() < 0.5 * np.abs(np.diff(moving.angles(tt - rest), 2, axis=0) / dt ** 2).max()
+    # cycle and static have no start rest; a bad value names the parameter
+    assert sim.ArmTrajectory('cycle', 'fast').start_rest == 0.0
+    with pytest.raises(ValueError, match='start_rest'):
+        sim.ArmTrajectory(name, 'fast', start_rest=-1.0)
 
 
 def test_fast_protocols_reach_360_deg_s_and_2g_slow_ones_stay_gentle():

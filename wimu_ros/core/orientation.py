@@ -8,7 +8,8 @@ vectorised ``batch`` twin that gives the same numbers and leaves the same state:
 - ``ecompass``: an exact accelerometer + magnetometer (TRIAD) solution on the
   same means, valid in every orientation and independent of the inclination.
 - ``fused``: the VQF filter (gyro + accel + mag, rest detection, magnetic
-  disturbance rejection); falls back to ``ecompass`` without a gyroscope.
+  disturbance rejection) with thresholds for arm motion (ARM_VQF_PARAMS) and
+  named presets (FUSED_PRESETS); falls back to ``ecompass`` without a gyroscope.
 
 Inputs are SI (REP 145): ``accel`` specific force in m/s^2 (+G0 on an axis
 pointing up at rest), ``mag`` in tesla (any unit works: only its direction is
@@ -22,6 +23,7 @@ are there. No NaN and no exception from bad numbers ever reaches an output.
 """
 from __future__ import annotations
 
+import re
 from collections import deque
 from dataclasses import dataclass
 from typing import Optional, Union
@@ -283,11 +285,85 @@ class EcompassMethod(_MeanMethod):
                 'valid': has_head}
 
 
+def _snake(name: str) -> str:
+    """camelCase -> snake_case (``restThGyr`` -> ``rest_th_gyr``)."""
+    return re.sub(r'(?<!^)([A-Z])', r'_\1', name).lower()
+
+
+VQF_DEFAULTS: dict = dict(vqf.VQF(1.0).params)
+"""The ``vqf`` package's own parameter defaults (``VQFParams`` names)."""
+
+VQF_PARAM_NAMES: dict[str, str] = {**{_snake(k): k for k in VQF_DEFAULTS}, **{k: k for k in VQF_DEFAULTS}}
+"""Accepted keyword -> ``VQFParams`` name: the snake_case form and the name itself."""
+
+GYRO_SAMPLING = ('interval', 'instant')
+
+ARM_VQF_PARAMS: dict = {'rest_th_gyr': 1.0, 'mag_new_min_gyr': 5.0}
+"""Where ``fused`` departs from the vqf package's defaults (2.0 and 20.0 deg/s),
+for arm motion. Rest means under 1 deg/s: slow arm sweeps turn at a few deg/s
+and must not count as rest, or VQF learns them as gyro bias (1.5 deg/s on the
+slow free motion, 6 deg of shoulder direction). A magnetic reference is
+accepted while turning at 5 deg/s or more: slow arm motion never reaches 20, so
+VQF kept the field it first saw as "disturbed" and ran on gyro heading alone,
+and a magnet near the forearm then went unnoticed. On BROAD both change the
+result by under 0.06 deg (benchmarks/broad.py)."""
+
+FUSED_PRESETS: dict[str, dict] = {
+    'default': dict(ARM_VQF_PARAMS),
+    'vqf': {},
+    'shimmer': {**ARM_VQF_PARAMS, 'gyro_sampling': 'instant'},
+}
+"""Named ``fused`` settings. ``default``: ARM_VQF_PARAMS, gyro samples taken as
+the mean rate over the interval before each (VQF's assumption; right for
+BROAD's IMU). ``vqf``: exactly the vqf package's defaults. ``shimmer``:
+``default`` for a gyro sampled at the instant (the Shimmer2r's analog gyro read
+by the ADC, and the simulator's): the trapezoid rule of ``FusedMethod``."""
+
+
+def _checked(params: dict) -> dict:
+    """Keywords -> ``gyro_sampling`` and ``VQFParams`` names, values checked
+    (bool for ``*Enabled``, finite float else)."""
+    out: dict = {}
+    for key, value in params.items():
+        if key == 'gyro_sampling':
+            if value not in GYRO_SAMPLING:
+                raise ValueError(f'fused: gyro_sampling must be one of {", ".join(GYRO_SAMPLING)}, got {value!r}')
+            out[key] = value
+            continue
+        if key not in VQF_PARAM_NAMES:
+            raise ValueError(f'fused: unknown parameter {key!r}; allowed: sample_time, gyro_sampling, '
+                             f'preset, {", ".join(sorted(k for k in VQF_PARAM_NAMES if "_" in k))} '
+                             f'(or their VQFParams names)')
+        name = VQF_PARAM_NAMES[key]
+        if name in out:
+            raise ValueError(f'fused: parameter {name} given twice ({key!r})')
+        if isinstance(VQF_DEFAULTS[name], bool):
+            if not isinstance(value, (bool, np.bool_)):
+                raise ValueError(f'fused: {key} must be true or false, got {value!r}')
+            out[name] = bool(value)
+            continue
+        try:
+            v = float(value)
+        except (TypeError, ValueError):
+            v = float('nan')
+        if isinstance(value, (bool, np.bool_)) or not np.isfinite(v):
+            raise ValueError(f'fused: {key} must be a finite number, got {value!r}')
+        out[name] = v
+    return out
+
+
+def fused_params(preset: str = 'default', **overrides) -> dict:
+    """The settings of a FUSED_PRESETS entry with overrides, checked:
+    ``{'gyro_sampling': ..., <VQFParams name>: value, ...}``."""
+    if preset not in FUSED_PRESETS:
+        raise ValueError(f'unknown fused preset {preset!r}; allowed: {", ".join(FUSED_PRESETS)}')
+    return {'gyro_sampling': 'interval', **_checked(FUSED_PRESETS[preset]), **_checked(overrides)}
+
+
 class FusedMethod:
     """Gyro + accel + mag fusion with VQF (Laidig and Seel 2023).
 
-    Rest detection, gyro bias estimation and magnetic disturbance rejection are
-    on. VQF's 9D quaternion is already sensor -> ENU (x east, z up, heading from
+    VQF's 9D quaternion is already sensor -> ENU (x east, z up, heading from
     the horizontal field), so only the component order changes (w, x, y, z) ->
     (x, y, z, w). VQF runs at a fixed sample time: ``sample_time`` if given,
     otherwise the first ``dt`` seen; a sample with a different ``dt`` has its
@@ -295,6 +371,19 @@ class FusedMethod:
     Non-finite or missing accel/mag samples are passed as (0, 0, 0), which
     VQF skips. ``history_size`` is used only by the ``ecompass`` fallback; the
     inclination is not used.
+
+    ``gyro_sampling``: VQF turns each gyro sample by rate * dt over the
+    interval that ends at it, which is right for a sample that is the mean rate
+    over that interval (``interval``, the default). For a sample of the rate at
+    its instant (``instant``) that runs half a sample ahead; VQF is then given
+    the mean of each sample and the previous usable one (trapezoid rule; the
+    first sample after ``reset`` is used as it is).
+
+    ``preset`` (FUSED_PRESETS; ``default``: the vqf package's defaults with
+    ARM_VQF_PARAMS) and any VQF parameter, by its ``VQFParams`` name or in
+    snake_case (``rest_th_gyr=0.5``, ``tau_acc=3.0``) set the filter (rest
+    detection, gyro bias estimation and magnetic disturbance rejection on
+    unless turned off); explicit keywords win over the preset.
 
     Without a usable gyro sample (None, not finite, beyond MAX_GYRO, or
     dt not > 0) the result is the
@@ -304,29 +393,39 @@ class FusedMethod:
     """
 
     def __init__(self, history_size: int = 5, sample_time: Optional[float] = None,
-                 tau_acc: float = 3.0, tau_mag: float = 9.0) -> None:
+                 preset: str = 'default', **params) -> None:
         if sample_time is not None and not sample_time > 0:
             raise ValueError(f'sample_time must be > 0, got {sample_time}')
+        settings = fused_params(preset, **params)
+        self.gyro_sampling: str = settings.pop('gyro_sampling')
         self.sample_time = sample_time
-        self.tau_acc = float(tau_acc)
-        self.tau_mag = float(tau_mag)
+        self.vqf_params = settings
+        vqf.VQF(1.0, **self.vqf_params)  # the values VQF itself refuses fail here, not at the first sample
         self._ecompass = EcompassMethod(history_size)
         self._vqf: Optional[vqf.VQF] = None
         self._ts: Optional[float] = None
+        self._last_gyro: Optional[np.ndarray] = None
 
     def reset(self) -> None:
         """Restart the filter and the fallback history."""
         self._ecompass.reset()
         self._vqf = None
         self._ts = None
+        self._last_gyro = None
 
     def _filter(self, dt: float) -> vqf.VQF:
         if self._vqf is None:
             self._ts = float(self.sample_time if self.sample_time is not None else dt)
-            self._vqf = vqf.VQF(self._ts, tauAcc=self.tau_acc, tauMag=self.tau_mag,
-                                restBiasEstEnabled=True, motionBiasEstEnabled=True,
-                                magDistRejectionEnabled=True)
+            self._vqf = vqf.VQF(self._ts, **self.vqf_params)
         return self._vqf
+
+    def _interval_rates(self, gyro: np.ndarray) -> np.ndarray:
+        """The rate VQF applies over each interval (see ``gyro_sampling``); keeps the last sample."""
+        if self.gyro_sampling == 'interval':
+            return gyro
+        prev = np.concatenate([gyro[:1] if self._last_gyro is None else self._last_gyro[None], gyro[:-1]])
+        self._last_gyro = gyro[-1].copy()
+        return 0.5 * (prev + gyro)
 
     def update(self, accel: ArrayLike, mag: Optional[ArrayLike] = None,
                gyro: Optional[ArrayLike] = None, dt: float = 0.0) -> OrientationResult:
@@ -353,7 +452,8 @@ class FusedMethod:
         fallback = ~use
         if np.any(use):
             f = self._filter(float(dts[use][0]))
-            g_in = np.ascontiguousarray(gy[use] * (dts[use] / self._ts)[:, None])
+            rates = self._interval_rates(gy[use])
+            g_in = np.ascontiguousarray(rates * (dts[use] / self._ts)[:, None])
             a_in = np.ascontiguousarray(np.where(acc_ok[:, None], acc, 0.0)[use])
             m_in = (np.ascontiguousarray(np.where(mag_ok[:, None], mg, 0.0)[use]) if mg is not None
                     else np.zeros((int(use.sum()), 3)))
@@ -373,8 +473,9 @@ def make_method(name: str, history_size: int = 5, magnetic_inclination_deg: floa
                 **kw):
     """The orientation method ``name`` (one of METHODS) as a streaming object.
 
-    Extra keywords: ``fused`` takes ``sample_time``, ``tau_acc``, ``tau_mag``.
-    ``ecompass`` and ``fused`` do not use the inclination.
+    Extra keywords: ``fused`` takes ``sample_time``, ``gyro_sampling``,
+    ``preset`` and VQF parameters (see ``FusedMethod``). ``ecompass`` and
+    ``fused`` do not use the inclination.
     """
     if name == 'paper':
         if kw:

@@ -17,6 +17,12 @@ rules:
 
 Orientation and joint angles are computed with the methods' ``batch`` twins,
 which give the same numbers as the nodes' one-at-a-time ``update`` calls.
+
+Option, not in the nodes: ``reference`` (``ReferencePosture``), a static
+posture with known joint angles held at the start, as labs record an N-pose:
+each sensor's constant mounting rotation is estimated from it and removed
+before the joint angles (``mounting_rotation``). It assumes the subject holds
+exactly those angles, facing the given heading.
 """
 from __future__ import annotations
 
@@ -26,14 +32,14 @@ from typing import Any, Callable, Iterable, Mapping, Optional, Sequence, Union
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from . import arm, shimmer
+from . import arm, frames, shimmer
 from .calibration import shimmer_default
 from .driver_core import DriverCore, Reading
 from .evaluate import Evaluation, evaluate_joints
 from .layout import PacketDecoder
 from .orientation import METHODS, make_method
 from .pairing import DtRule
-from .simulate import Session
+from .simulate import Session, rotations_from_angles
 
 DEFINITIONS = ('auto', 'paper', 'exact', 'isb')
 DEFAULT_SENSORS = {1: 'upper_arm', 2: 'forearm'}
@@ -69,6 +75,43 @@ class SensorTrack:
     quat: np.ndarray        # (n, 4) x, y, z, w sensor -> ENU
     rpy: np.ndarray         # (n, 3) paper (pitch, yaw, roll)
     valid: np.ndarray       # (n,) bool
+
+
+@dataclass(frozen=True)
+class ReferencePosture:
+    """Joint angles (5,) rad held still over stamps [t0, t1) s, subject facing
+    ``heading`` (rad CCW from north): the reference pose for mounting alignment."""
+
+    t0: float
+    t1: float
+    angles: tuple[float, ...]
+    heading: float = 0.0
+
+    def segment_rotations(self) -> tuple[np.ndarray, np.ndarray]:
+        """(R_upper, R_forearm) (3, 3) of the posture (``simulate.rotations_from_angles``)."""
+        a = np.asarray(self.angles, dtype=float)
+        if a.shape != (5,) or not np.all(np.isfinite(a)):
+            raise PipelineError(f'reference posture angles must be 5 finite numbers, got {self.angles!r}')
+        return rotations_from_angles(a, self.heading)
+
+
+def mounting_rotation(track: SensorTrack, R_segment: np.ndarray, t0: float, t1: float, name: str) -> np.ndarray:
+    """M (3, 3) with R_segment = R_sensor @ M: the mean over the track's valid
+    samples stamped in [t0, t1) of R_sensor^T R_segment (chordal mean)."""
+    pick = track.valid & (track.stamp >= t0) & (track.stamp < t1)
+    if not np.any(pick):
+        raise PipelineError(f'sensor {name!r}: no valid orientation stamped in the reference posture '
+                            f'window [{t0}, {t1}) s')
+    R_s = Rotation.from_quat(track.quat[pick])
+    return (R_s.inv() * Rotation.from_matrix(R_segment)).mean().as_matrix()
+
+
+def aligned_track(track: SensorTrack, M: np.ndarray) -> SensorTrack:
+    """The track with every rotation R replaced by R @ M (rpy: the exact angles of R @ M)."""
+    R = Rotation.from_quat(track.quat).as_matrix() @ M if len(track.quat) else np.zeros((0, 3, 3))
+    rpy = np.stack(frames.angles_from_rotation(R), axis=-1).reshape(-1, 3)
+    quat = Rotation.from_matrix(R).as_quat().reshape(-1, 4) if len(R) else track.quat
+    return SensorTrack(track.index, track.stamp, quat, rpy, track.valid)
 
 
 def resolve_definition(definition: str, method: str) -> str:
@@ -131,12 +174,17 @@ def _rows(readings: Sequence[Reading], attr: str) -> Optional[np.ndarray]:
 
 
 def orient_sensor(readings: Sequence[Reading], index: np.ndarray, method: str, rate_hz: float,
-                  history_size: int = 5, magnetic_inclination_deg: float = 41.0) -> SensorTrack:
-    """One sensor's samples (in order) through a fresh orientation method, dt by ``DtRule``."""
+                  history_size: int = 5, magnetic_inclination_deg: float = 41.0,
+                  method_params: Optional[Mapping[str, Any]] = None) -> SensorTrack:
+    """One sensor's samples (in order) through a fresh orientation method, dt by ``DtRule``.
+
+    ``method_params``: extra keywords of ``orientation.make_method`` (e.g. ``{'preset': 'arm'}``).
+    """
     stamps = np.array([header_stamp(r.stamp) for r in readings], dtype=float)
     rule = DtRule(rate_hz)
     dt = np.array([rule(s) for s in stamps], dtype=float)
-    est = make_method(method, history_size=history_size, magnetic_inclination_deg=magnetic_inclination_deg)
+    est = make_method(method, history_size=history_size, magnetic_inclination_deg=magnetic_inclination_deg,
+                      **dict(method_params or {}))
     accel = _rows(readings, 'accel')
     if accel is None:
         accel = np.full((len(readings), 3), np.nan)
@@ -195,15 +243,21 @@ def run_core_pipeline(source: Union[Session, Iterable[Reading]], method: str, ra
                       history_size: int = 5, magnetic_inclination_deg: float = 41.0,
                       shoulder_sensor: str = 'upper_arm', elbow_sensor: str = 'forearm',
                       definition: str = 'auto', side: str = 'right', max_skew: Optional[float] = None,
-                      **reading_kw) -> JointSeries:
+                      method_params: Optional[Mapping[str, Any]] = None,
+                      reference: Optional[ReferencePosture] = None, **reading_kw) -> JointSeries:
     """Joint angles the live nodes would publish for a simulated session or driver readings.
 
     ``source``: a ``simulate.Session`` (its bytes go through ``session_readings``,
     extra keywords go there) or ``DriverCore`` readings in arrival order.
     ``rate_hz``: the nodes' nominal rate (default: the session's; required for readings).
-    ``max_skew``: see ``combine_joints``.
+    ``max_skew``: see ``combine_joints``; ``method_params``: see ``orient_sensor``.
+    ``reference``: remove each sensor's mounting rotation estimated on this
+    posture (module docstring; not with the ``paper`` definition, whose angles
+    come from the paper's formulas).
     """
     defn = resolve_definition(definition, method)
+    if reference is not None and defn == 'paper':
+        raise PipelineError('a reference posture needs the exact or isb definition, not paper')
     if isinstance(source, Session):
         readings = session_readings(source, **reading_kw)
         rate = source.rate_hz if rate_hz is None else rate_hz
@@ -225,7 +279,11 @@ def run_core_pipeline(source: Union[Session, Iterable[Reading]], method: str, ra
             heard = sorted({r.sensor for r in readings})
             raise PipelineError(f'no sample of sensor {name!r} (heard: {", ".join(heard) or "none"})')
         tracks[name] = orient_sensor([readings[k] for k in idx], idx, method, rate,
-                                     history_size, magnetic_inclination_deg)
+                                     history_size, magnetic_inclination_deg, method_params)
+    if reference is not None:
+        for name, R_seg in zip((shoulder_sensor, elbow_sensor), reference.segment_rotations()):
+            M = mounting_rotation(tracks[name], R_seg, reference.t0, reference.t1, name)
+            tracks[name] = aligned_track(tracks[name], M)
     return combine_joints(tracks[shoulder_sensor], tracks[elbow_sensor], defn, len(readings),
                           shoulder_sensor, elbow_sensor, side, max_skew)
 

@@ -62,6 +62,14 @@ FREE_CENTRE_DEG = (90.0, 0.0, -60.0, 80.0, 0.0)
 FREE_AMPLITUDE_DEG = (45.0, 45.0, 30.0, 45.0, 60.0)
 FREE_CYCLES = (2, 3, 5, 4, 7)
 FREE_SLOW_PERIOD = 120.0
+START_REST = {'slow': 0.0, 'fast': 3.0}
+"""Seconds a sweep or free protocol holds its start posture before moving, by
+speed. A fast recording, like a lab's, starts with the sensors at rest (the
+filters settle and estimate gyro bias); the slow protocols start at rest anyway
+(zero rate, tiny acceleration)."""
+START_BLEND = 1.0
+"""Seconds over which the motion after a start rest speeds up from still to full
+(time warp with a cosine ramp: rate and acceleration start from zero)."""
 CYCLE_TRANSITION = {'slow': 8.0, 'fast': 0.8}
 """Seconds of the smooth move between two sweeps of the ``cycle`` protocol."""
 
@@ -84,9 +92,14 @@ class ArmTrajectory:
     ``side='left'`` mirrors the motion (alpha2, alpha3, sigma2 negated).
     ``cycle`` runs the five sweeps in turn, one full sweep each, each preceded
     by a smooth move from the previous sweep's start posture (so it loops).
+    ``start_rest`` (s, default START_REST[speed]; sweeps and free only): hold
+    the start posture this long, then speed up over START_BLEND s; the default
+    duration grows by ``start_rest + START_BLEND / 2`` so it still ends after
+    whole sweeps.
     """
 
-    def __init__(self, name: str, speed: str = 'slow', side: str = 'right', heading: float = 0.0):
+    def __init__(self, name: str, speed: str = 'slow', side: str = 'right', heading: float = 0.0,
+                 start_rest: Optional[float] = None):
         if name not in PROTOCOLS:
             raise ValueError(f'unknown protocol {name!r}; choose one of {", ".join(PROTOCOLS)}')
         if speed not in SPEEDS:
@@ -94,12 +107,16 @@ class ArmTrajectory:
         if side not in ('right', 'left'):
             raise ValueError(f'unknown side {side!r}; choose right or left')
         self.name, self.speed, self.side, self.heading = name, speed, side, float(heading)
+        rest = START_REST[speed] if start_rest is None else float(start_rest)
+        if not 0.0 <= rest < float('inf'):
+            raise ValueError(f'start_rest must be a finite number >= 0, got {start_rest!r}')
+        self.start_rest = 0.0  # the motion itself first (the fast free period is measured on it)
         self._mirror = np.array([1.0, -1.0, -1.0, 1.0, -1.0]) if side == 'left' else np.ones(5)
         self._pieces: list[tuple[float, ArmTrajectory]] = []
         if name == 'cycle':
             start = 0.0
             for p in SWEEP_PROTOCOLS:
-                piece = ArmTrajectory(p, speed, side)
+                piece = ArmTrajectory(p, speed, side, start_rest=0.0)
                 self._pieces.append((start + CYCLE_TRANSITION[speed], piece))
                 start += CYCLE_TRANSITION[speed] + piece.period
             self.period = start
@@ -126,11 +143,14 @@ class ArmTrajectory:
             self._amplitude = np.zeros(5)
             self._cycles = np.ones(5)
             self.period = SLOW_PERIOD
+        if name in SWEEPS or name == 'free':
+            self.start_rest = rest
         once = name in ('free', 'cycle')
-        self.default_duration = self.period if once else SWEEPS_PER_SESSION * self.period
+        lead = self.start_rest + 0.5 * START_BLEND if self.start_rest > 0 else 0.0
+        self.default_duration = lead + (self.period if once else SWEEPS_PER_SESSION * self.period)
 
     def _peak_sensor_rate(self, n: int = 4000) -> float:
-        """Largest angular speed (rad/s) of either segment over one period."""
+        """Largest angular speed (rad/s) of either segment over one period (before any start rest)."""
         t = np.linspace(0.0, self.period, n)
         h = 1e-4 * self.period
         peak = 0.0
@@ -139,11 +159,21 @@ class ArmTrajectory:
             peak = max(peak, float(np.max(rel.magnitude())) / (2 * h))
         return peak
 
+    def motion_time(self, t) -> np.ndarray:
+        """Time along the motion at clock time t: 0 during the start rest, then a
+        cosine ramp of its rate over START_BLEND s, then t - start_rest - START_BLEND / 2."""
+        t = np.asarray(t, dtype=float)
+        if self.start_rest <= 0:
+            return t
+        tau = np.clip(t - self.start_rest, 0.0, None)
+        ramp = 0.5 * tau - START_BLEND / (2 * np.pi) * np.sin(np.pi * np.minimum(tau, START_BLEND) / START_BLEND)
+        return np.where(tau < START_BLEND, ramp, tau - 0.5 * START_BLEND)
+
     def angles(self, t) -> np.ndarray:
         """Joint angles (..., 5) at times t: each starts at rest at centre - amplitude."""
         if self._pieces:
             return self._cycle_angles(np.asarray(t, dtype=float))
-        t = np.asarray(t, dtype=float)[..., None]
+        t = self.motion_time(t)[..., None]
         phase = 2 * np.pi * self._cycles * t / self.period
         return self._mirror * (self._centre - self._amplitude * np.cos(phase))
 
@@ -490,7 +520,8 @@ def simulate_session(protocol: str = 'free', duration: Optional[float] = None, r
                      faults: Optional[Faults] = None, speed: str = 'slow', heading: float = 0.0,
                      inclination_deg: float = 41.0, field_strength: float = 45e-6,
                      rssi_dbm: float = -60.0, arm: Arm = Arm(), t0: float = 0.0,
-                     packet_start: int | dict[int, int] = 0, chunk: int = 0) -> Session:
+                     packet_start: int | dict[int, int] = 0, chunk: int = 0,
+                     start_rest: Optional[float] = None) -> Session:
     """Simulate the network for one protocol. Same arguments (and seed), same bytes.
 
     Sensors sample together at t0 + k / rate_hz; each sample is one packet per
@@ -499,8 +530,9 @@ def simulate_session(protocol: str = 'free', duration: Optional[float] = None, r
     that ended there; ``packet_start`` sets the first packet number
     (one for all or per node id) and ``chunk`` picks a fresh noise stream, so
     consecutive chunks continue one another (``stream_sessions``).
+    ``start_rest``: see ``ArmTrajectory`` (default: START_REST[speed]).
     """
-    traj = ArmTrajectory(protocol, speed, side, heading)
+    traj = ArmTrajectory(protocol, speed, side, heading, start_rest)
     t = sample_times(traj.default_duration if duration is None else duration, rate_hz, t0)
     sims = default_sensors(sensors, fast=speed == 'fast', seed=seed) if isinstance(sensors, int) else list(sensors)
     dist = () if disturbance is None else (disturbance,) if isinstance(disturbance, Disturbance) else tuple(disturbance)
@@ -571,7 +603,8 @@ def stream_sessions(protocol: str = 'free', duration: Optional[float] = None, ra
     continuous trajectory, the sensors' misalignments stay fixed and each chunk
     draws fresh noise.
     """
-    chunk_len = ArmTrajectory(protocol, kwargs.get('speed', 'slow'), kwargs.get('side', 'right')).default_duration \
+    chunk_len = ArmTrajectory(protocol, kwargs.get('speed', 'slow'), kwargs.get('side', 'right'),
+                              start_rest=kwargs.get('start_rest')).default_duration \
         if duration is None else duration
     if chunk_len * rate_hz < 1:
         raise ValueError(f'a chunk of {chunk_len} s at {rate_hz} Hz holds no sample')
