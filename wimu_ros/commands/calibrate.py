@@ -110,25 +110,20 @@ def open_sf(host: str, port: int, layout: str = '') -> tuple[Poll, Callable[[], 
 
 def read_bag_si(bag: str, prefix: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(accel, mag, gyro) SI rows from ``P/imu/data_raw`` and ``P/imu/mag`` of a bag."""
-    from rosbags.highlevel import AnyReader
-    from rosbags.typesys import Stores, get_typestore
+    from wimu_ros.bag.reader import BagReader
     p = '/' + prefix.strip('/') if prefix.strip('/') else ''
     want = {f'{p}/imu/data_raw': 'imu', f'{p}/imu/mag': 'mag'}
     acc, gyr, mag = [], [], []
     try:
-        reader = AnyReader([Path(bag)], default_typestore=get_typestore(Stores.ROS2_JAZZY))
-        reader.open()
-    except Exception as exc:  # rosbags has several reader error types
-        raise cal.CalibrationError(f'{bag}: cannot open bag: {exc}') from None
+        reader = BagReader(bag)   # a rosbag2 folder, even one named *.bag, or a ROS 1 file
+    except (OSError, ValueError) as exc:
+        raise cal.CalibrationError(str(exc)) from None
     try:
-        conns = [c for c in reader.connections if c.topic in want]
         for topic in want:
-            if not any(c.topic == topic for c in conns):
-                have = sorted({c.topic for c in reader.connections})
-                raise cal.CalibrationError(f'{bag}: topic {topic} not found (bag has {have})')
-        for conn, _, raw in reader.messages(connections=conns):
-            msg = reader.deserialize(raw, conn.msgtype)
-            if want[conn.topic] == 'imu':
+            if topic not in reader.topics:
+                raise cal.CalibrationError(f'{bag}: topic {topic} not found (bag has {sorted(reader.topics)})')
+        for topic, _, _, msg in reader.messages(want):
+            if want[topic] == 'imu':
                 a, w = msg.linear_acceleration, msg.angular_velocity
                 acc.append((a.x, a.y, a.z))
                 gyr.append((w.x, w.y, w.z))

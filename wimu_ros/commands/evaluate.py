@@ -34,43 +34,42 @@ def read_joint_states(bag: Path, topics: list[str]) -> tuple[dict[str, dict[str,
     A message whose position list is shorter than its name list is skipped with a
     warning naming the topic and message index; the others are kept.
     """
-    from rosbags.highlevel import AnyReader
-    from rosbags.typesys import Stores, get_typestore
+    from wimu_ros.bag.reader import BagReader
+    from wimu_ros.bag.typestore import typestore
 
     if not bag.exists():
         raise BagError(f'{bag}: no such bag')
     raw: dict[str, dict[str, tuple[list[int], list[float]]]] = {t: {} for t in topics}
     warnings: list[str] = []
     try:
-        reader = AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_JAZZY))
-        reader.open()
-    except Exception as exc:  # rosbags raises several unrelated types for unreadable bags
-        raise BagError(f'{bag}: cannot open bag: {exc}') from exc
+        reader = BagReader(bag)   # a rosbag2 folder, even one named *.bag, or a ROS 1 file
+    except (OSError, ValueError) as exc:
+        raise BagError(str(exc)) from exc
+    store = typestore()
     try:
-        present = {c.topic: c.msgtype for c in reader.connections}
+        present = {name: info.msgtype for name, info in reader.topics.items()}
         for topic in topics:
             if topic not in present:
                 raise BagError(f'{bag}: no topic {topic}; topics in the bag: {", ".join(sorted(present)) or "none"}')
             if present[topic] != JOINT_STATE:
                 raise BagError(f'{bag}: topic {topic} is {present[topic]}, expected {JOINT_STATE}')
         index = dict.fromkeys(topics, 0)
-        conns = [c for c in reader.connections if c.topic in topics]
-        for conn, bag_time, data in reader.messages(connections=conns):
-            i = index[conn.topic]
-            index[conn.topic] += 1
+        for topic, msgtype, bag_time, data in reader.raw_messages(topics):
+            i = index[topic]
+            index[topic] += 1
             try:
-                msg = reader.deserialize(data, conn.msgtype)
+                msg = store.deserialize_cdr(data, msgtype)
             except Exception as exc:  # a corrupt message must not lose the others
-                warnings.append(f'{bag}: {conn.topic} message {i}: cannot deserialize ({exc}); skipped')
+                warnings.append(f'{bag}: {topic} message {i}: cannot deserialize ({exc}); skipped')
                 continue
             if len(msg.position) < len(msg.name):
-                warnings.append(f'{bag}: {conn.topic} message {i}: {len(msg.name)} names but '
+                warnings.append(f'{bag}: {topic} message {i}: {len(msg.name)} names but '
                                 f'{len(msg.position)} positions; skipped')
                 continue
             stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
             if stamp == 0:
                 stamp = bag_time
-            joints = raw[conn.topic]
+            joints = raw[topic]
             for name, pos in zip(msg.name, msg.position):
                 ts, vs = joints.setdefault(name, ([], []))
                 ts.append(stamp)
