@@ -44,6 +44,9 @@ wimu_orientation:
     history_size: 5
     # Theta: magnetic inclination used by the paper's yaw equation (deg)
     magnetic_inclination_deg: 41.0
+    # settings of the fused method: default (tuned for arm motion), vqf (the vqf
+    # package's own defaults), shimmer (default, gyro sampled at the instant)
+    fused_preset: default
     # read these namespaces instead of /wimu/<name> (any REP 145 IMU), e.g. ["/imu"]
     prefixes: [""]
 

@@ -54,6 +54,7 @@ class ProcessOptions:
     """Parameters, with the live nodes' defaults."""
 
     method: str = 'ecompass'
+    fused_preset: str = 'default'
     history_size: int = 5
     magnetic_inclination_deg: float = 41.0
     rate_hz: float = 20.0
@@ -103,9 +104,10 @@ class SensorTrack:
         self.name = rd.sensor_name(prefix)
         self.pairer = Pairer()
         self.dt = DtRule(opts.rate_hz)
+        extra = {'preset': opts.fused_preset} if opts.method == 'fused' else {}
         self.method = core_orientation.make_method(
             opts.method, history_size=int(opts.history_size),
-            magnetic_inclination_deg=float(opts.magnetic_inclination_deg))
+            magnetic_inclination_deg=float(opts.magnetic_inclination_deg), **extra)
         self.pending: list[Any] = []
         self.count = 0
 

@@ -7,7 +7,7 @@ import sys
 
 def register(subparsers: argparse._SubParsersAction, name: str, help_text: str
              ) -> argparse.ArgumentParser:
-    from wimu_ros.core.orientation import METHODS
+    from wimu_ros.core.orientation import FUSED_PRESETS, METHODS
 
     p = subparsers.add_parser(
         name, help=help_text, description=(
@@ -17,6 +17,8 @@ def register(subparsers: argparse._SubParsersAction, name: str, help_text: str
     p.add_argument('inp', metavar='IN', help='input bag')
     p.add_argument('out', metavar='OUT', help='output bag directory (must not exist)')
     p.add_argument('--method', choices=METHODS, default='ecompass', help='orientation method')
+    p.add_argument('--fused-preset', choices=tuple(FUSED_PRESETS), default='default',
+                   help='settings of the fused method (as the orientation node\'s fused_preset)')
     p.add_argument('--history-size', type=int, default=5, metavar='N', help='samples averaged')
     p.add_argument('--inclination', type=float, default=41.0, metavar='DEG',
                    help='magnetic inclination (paper method)')
@@ -43,7 +45,8 @@ def run(args: argparse.Namespace) -> int:
     from wimu_ros.bag.processor import ProcessOptions, process
     from wimu_ros.core.calibration import CalibrationError
 
-    opts = ProcessOptions(method=args.method, history_size=args.history_size,
+    opts = ProcessOptions(method=args.method, fused_preset=args.fused_preset,
+                          history_size=args.history_size,
                           magnetic_inclination_deg=args.inclination, rate_hz=args.rate,
                           definition=args.definition, side=args.side,
                           shoulder_sensor=args.shoulder_sensor, elbow_sensor=args.elbow_sensor,

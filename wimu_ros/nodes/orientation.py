@@ -38,6 +38,8 @@ PARAMS = [
           check=lambda v: -90.0 <= float(v) <= 90.0, allowed='-90.0 .. 90.0'),
     Param('rate_hz', 20.0, 'nominal sample rate (dt of the first sample)', check=positive,
           allowed='> 0'),
+    Param('fused_preset', 'default', 'settings of the fused method (VQF)',
+          choices=tuple(core_orientation.FUSED_PRESETS)),
 ]
 
 
@@ -56,9 +58,10 @@ class SensorTrack:
         self.prefix = prefix
         self.pairer = Pairer()
         self.dt = DtRule(cfg['rate_hz'])
+        extra = {'preset': cfg['fused_preset']} if cfg['method'] == 'fused' else {}
         self.method = core_orientation.make_method(
             cfg['method'], history_size=int(cfg['history_size']),
-            magnetic_inclination_deg=float(cfg['magnetic_inclination_deg']))
+            magnetic_inclination_deg=float(cfg['magnetic_inclination_deg']), **extra)
         self.pub_imu = node.create_publisher(Imu, f'{prefix}/imu/data', QOS)
         self.pub_rpy = node.create_publisher(Vector3Stamped, f'{prefix}/rpy', QOS)
         node.create_subscription(Imu, f'{prefix}/imu/data_raw', self.on_imu, QOS)

@@ -101,27 +101,31 @@ def sensor_names(entries: Sequence[str]) -> list[str]:
     return names
 
 
-def init_rclpy(args=None) -> None:
-    """rclpy.init with Ctrl-C and SIGTERM raising KeyboardInterrupt in the spinning thread.
+STOP = None  # threading.Event set by SIGINT/SIGTERM (see init_rclpy)
 
-    The context stays valid until the node has closed its links and bags and
-    logged its summary; only then is rclpy shut down.
+
+def init_rclpy(args=None) -> None:
+    """rclpy.init with Ctrl-C and SIGTERM only setting a flag that the spin loop checks.
+
+    No exception is thrown into whatever rclpy call is running; the node
+    closes its links and bags and logs its summary while the context is
+    still valid, and only then is rclpy shut down.
     """
     import signal
+    import threading
 
     import rclpy
     from rclpy.signals import SignalHandlerOptions
 
-    def _interrupt(signum, frame):
-        raise KeyboardInterrupt
-
+    global STOP
+    STOP = threading.Event()
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    signal.signal(signal.SIGINT, _interrupt)
-    signal.signal(signal.SIGTERM, _interrupt)
+    signal.signal(signal.SIGINT, lambda signum, frame: STOP.set())
+    signal.signal(signal.SIGTERM, lambda signum, frame: STOP.set())
 
 
 def spin_until_interrupted(node_or_executor) -> None:
-    """Spin in short waits so SIGINT/SIGTERM are handled even when no message arrives."""
+    """Spin in short waits until SIGINT/SIGTERM (or rclpy shutdown)."""
     import rclpy
     from rclpy.executors import Executor, SingleThreadedExecutor
 
@@ -129,7 +133,7 @@ def spin_until_interrupted(node_or_executor) -> None:
     if not isinstance(executor, Executor):
         executor = SingleThreadedExecutor()
         executor.add_node(node_or_executor)
-    while rclpy.ok():
+    while rclpy.ok() and not (STOP is not None and STOP.is_set()):
         executor.spin_once(timeout_sec=0.2)
 
 
