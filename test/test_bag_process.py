@@ -186,7 +186,10 @@ def test_play_nodes_record_loses_nothing_and_matches_process(tmp_path, ros_env):
         return subprocess.Popen([sys.executable, '-m', *args], env=ros_env, cwd=str(BAGS.parent),
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     rec_path = tmp_path / 'live.bag'
-    nodes = [start(['wimu_ros.nodes.orientation']), start(['wimu_ros.nodes.joint_angles'])]
+    # max_skew: join the two sensors' samples of the same stamp only (the simulated sensors
+    # sample together), so each stamp gives one joint state, whatever order DDS delivers in
+    nodes = [start(['wimu_ros.nodes.orientation']),
+             start(['wimu_ros.nodes.joint_angles', '--ros-args', '-p', 'max_skew:=0.001'])]
     rec = start(['wimu_ros.cli', 'record', str(rec_path)])
     try:
         # the recorder subscribes to the nodes' outputs before anything is played
@@ -221,13 +224,12 @@ def test_play_nodes_record_loses_nothing_and_matches_process(tmp_path, ros_env):
         assert counts[f'/wimu/{s}/imu/data'] == 200 and counts[f'/wimu/{s}/rpy'] == 200
     live = joint_series(rec_path, '/arm/joint_states')
     offline = tmp_path / 'offline.bag'
-    process(FREE, offline, ProcessOptions())
+    process(FREE, offline, ProcessOptions(max_skew=0.001))
     est = joint_series(offline, '/arm/joint_states')
-    # Live, the first imu/data_raw may beat its imu/mag (two topics, no order across them):
-    # the Pairer then sends it without a magnetometer sample, so the first stamp may have no
-    # valid orientation and the next history_size (5) samples average one mag sample less.
+    # imu/data_raw and imu/mag are paired by stamp, whatever order they arrive in
     stamps = sorted(est)
-    assert set(live) <= set(stamps) and set(stamps[1:]) <= set(live)
+    assert sorted(live) == stamps and len(stamps) == 200
+    assert counts['/arm/joint_states'] == 200
     # per sensor the live orientation node and the offline batch agree to 1e-9 rad
     for s in ('upper_arm', 'forearm'):
         topic = f'/wimu/{s}/rpy'
@@ -235,11 +237,9 @@ def test_play_nodes_record_loses_nothing_and_matches_process(tmp_path, ros_env):
             lv = {wr.stamp_ns(m.header): m.vector for _, _, _, m in a.messages([topic])}
             of = {wr.stamp_ns(m.header): m.vector for _, _, _, m in b.messages([topic])}
         assert sorted(lv) == sorted(of)
-        for stamp in sorted(of)[6:]:
+        for stamp in sorted(of):
             np.testing.assert_allclose([lv[stamp].x, lv[stamp].y, lv[stamp].z],
                                        [of[stamp].x, of[stamp].y, of[stamp].z], atol=1e-9, rtol=0)
-    # The live joint_angles node combines the newest orientation of each sensor in arrival
-    # order; when DDS delivers upper_arm(t+1) before forearm(t), its message of stamp t
-    # mixes two instants. Everywhere else it equals the offline result to 1e-9 rad.
-    same = [np.allclose(live[t], est[t], atol=1e-9, rtol=0) for t in stamps[6:]]
-    assert sum(same) >= 0.9 * len(same), f'{len(same) - sum(same)} of {len(same)} stamps differ'
+    # and the joint angles equal the offline result to 1e-9 rad at every stamp
+    for t in stamps:
+        np.testing.assert_allclose(live[t], est[t], atol=1e-9, rtol=0)

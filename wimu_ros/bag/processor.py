@@ -55,6 +55,9 @@ class ProcessOptions:
 
     method: str = 'ecompass'
     fused_preset: str = 'default'
+    max_skew: float = 0.0
+    """As the joint_angles node's max_skew: 0 = every update; > 0 = only when the two
+    sensors' samples are at most this many seconds apart."""
     history_size: int = 5
     magnetic_inclination_deg: float = 41.0
     rate_hz: float = 20.0
@@ -146,12 +149,14 @@ class SensorTrack:
 class JointMerger:
     """Merges two sensors' orientation streams into joint angles in stamp order."""
 
-    def __init__(self, definition: str, names: list[str], max_queue: int) -> None:
+    def __init__(self, definition: str, names: list[str], max_queue: int, max_skew: float = 0.0) -> None:
         self.definition = definition
         self.names = names
         self.max_queue = max_queue
+        self.max_skew_ns = int(round(max_skew * 1e9))
         self.queues: dict[str, list[tuple[int, int, Any]]] = {'upper': [], 'forearm': []}
         self.latest: dict[str, Any] = {'upper': None, 'forearm': None}
+        self.latest_stamp: dict[str, int] = {'upper': 0, 'forearm': 0}
 
     def push(self, role: str, res: dict[str, Any]) -> None:
         if self.definition == 'paper':
@@ -180,9 +185,12 @@ class JointMerger:
         group_log = 0
         for i, (s, role, t, v) in enumerate(events):
             self.latest['upper' if role == 0 else 'forearm'] = v
+            self.latest_stamp['upper' if role == 0 else 'forearm'] = s
             group_log = t if i == 0 or events[i - 1][0] != s else max(group_log, t)
             last_of_stamp = i + 1 == len(events) or events[i + 1][0] != s
-            if last_of_stamp and self.latest['upper'] is not None \
+            skewed = self.max_skew_ns > 0 and abs(
+                self.latest_stamp['upper'] - self.latest_stamp['forearm']) > self.max_skew_ns
+            if last_of_stamp and not skewed and self.latest['upper'] is not None \
                     and self.latest['forearm'] is not None:
                 stamps.append(s)
                 logs.append(group_log)
@@ -279,7 +287,7 @@ def process(inp: str | Path, out: str | Path, opts: ProcessOptions | None = None
         if len(roles) < 2:
             report.notes.append(f'no joint angles: need sensors {opts.shoulder_sensor!r} and '
                                 f'{opts.elbow_sensor!r}, have {sorted(by_name)}')
-        merger = JointMerger(definition, arm.joint_names(opts.side), 4 * opts.chunk)
+        merger = JointMerger(definition, arm.joint_names(opts.side), 4 * opts.chunk, opts.max_skew)
         inputs: dict[str, tuple[SensorTrack, str]] = {}
         written = {JOINT_TOPIC} if len(roles) == 2 else set()
         for p, track in tracks.items():

@@ -17,6 +17,8 @@ def register(subparsers: argparse._SubParsersAction, name: str, help_text: str
     p.add_argument('inp', metavar='IN', help='input bag')
     p.add_argument('out', metavar='OUT', help='output bag directory (must not exist)')
     p.add_argument('--method', choices=METHODS, default='ecompass', help='orientation method')
+    p.add_argument('--max-skew', type=float, default=0.0, metavar='S',
+                   help="as the joint_angles node's max_skew: join only samples at most S seconds apart")
     p.add_argument('--fused-preset', choices=tuple(FUSED_PRESETS), default='default',
                    help='settings of the fused method (as the orientation node\'s fused_preset)')
     p.add_argument('--history-size', type=int, default=5, metavar='N', help='samples averaged')
@@ -45,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
     from wimu_ros.bag.processor import ProcessOptions, process
     from wimu_ros.core.calibration import CalibrationError
 
-    opts = ProcessOptions(method=args.method, fused_preset=args.fused_preset,
+    opts = ProcessOptions(method=args.method, fused_preset=args.fused_preset, max_skew=args.max_skew,
                           history_size=args.history_size,
                           magnetic_inclination_deg=args.inclination, rate_hz=args.rate,
                           definition=args.definition, side=args.side,
