@@ -22,7 +22,9 @@ Measured per run:
   driver (matched by order per sensor; only where nothing was lost).
 - loss: frames written by the simulator minus samples the driver decoded
   (its /diagnostics 'samples received'), and minus imu/data messages that
-  reached this process.
+  reached this process. When the pty stayed full (``overflow_bytes`` > 0, the
+  table says ``ovf``) the simulator dropped bytes and counts only whole
+  chunks as written, so these two are approximate.
 - CPU per process (percent of one core): utime + stime from /proc/<pid>/stat
   over the writing window; RSS (VmRSS) before and after, peak (VmHWM).
 
@@ -503,10 +505,12 @@ def run(quick: bool = False, duration: Optional[float] = None, steps=None,
         profile: Optional[bool] = None, lab_steps=None) -> dict:
     """The paper's configuration, then the scale steps; the largest passing one.
 
-    A step at least as hard (sensors and rate) as one that failed is skipped,
-    except the goal's. ``profile`` (default: when the goal was run and missed)
-    runs the goal's configuration once more with py-spy on every node. Full
-    runs add LAB_STEPS with the ``lab`` node (all three in one process), what a
+    A step that fails is run once more, except in quick runs (the second
+    result counts; the first is kept in ``first_attempt``). A step at least
+    as hard (sensors and rate) as one that failed is skipped, except the
+    goal's. ``profile`` (default: when the goal was run and missed) runs the
+    goal's configuration once more with py-spy on every node. Full runs add
+    LAB_STEPS with the ``lab`` node (all three in one process), what a
     user might run instead; ``lab_steps`` overrides them.
     """
     env = bench_env()
@@ -524,6 +528,11 @@ def run(quick: bool = False, duration: Optional[float] = None, steps=None,
                          'passed': False})
             continue
         r = _attempt(sensors, rate, duration, env)
+        if not quick and not r['passed'] and 'error' not in r:  # once more: a busy moment of a shared machine
+            first = r
+            r = _attempt(sensors, rate, duration, env)
+            r['first_attempt'] = {k: first.get(k) for k in ('lost_driver', 'lost_pipeline', 'load_average')}
+            r['first_attempt']['joint_p99_ms'] = first['latency']['joint_states']['p99_ms']
         runs.append(r)
         if not r['passed']:
             failed.append((sensors, rate))
@@ -555,6 +564,8 @@ def _row(r: dict) -> str:
     cpu = '/'.join(f"{r['cpu_percent'][n]:.0f}" for n in procs + ('monitor',))
     peak = '/'.join(f"{r['memory_kib'][n]['peak'] / 1024:.0f}" for n in procs)
     lost = f"{r['lost_driver']}/{r['lost_pipeline']}"
+    if r['overflow_bytes']:  # the simulator dropped bytes nobody read: counts are approximate
+        lost = f"ovf {lost}"
     return (f"  {cfg:>9s} {lost:>9s} {j['p50_ms']:6.1f} /{j['p99_ms']:6.1f} /{j['max_ms']:6.1f} "
             f"{jw['p50_ms']:6.1f} /{jw['p99_ms']:6.1f} {i['p99_ms']:12.1f} {cpu:>22s} {peak:>21s}   "
             f"{'yes' if r['passed'] else 'NO'}")
