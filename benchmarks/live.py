@@ -381,7 +381,7 @@ class LiveRun:
 
     def _start_profilers(self, pids: dict[str, int]) -> dict[str, subprocess.Popen]:
         """py-spy on each node for the writing window (raw collapsed stacks, all threads)."""
-        spy = Path(sys.executable).with_name('py-spy')
+        spy = Path(sys.executable).with_name('py-spy')  # installed with pip into the same environment
         return {n: subprocess.Popen(
             [str(spy), 'record', '--pid', str(pids[n]), '--duration', str(max(1, int(self.duration))),
              '--rate', '200', '--nonblocking', '--format', 'raw', '--output',
@@ -542,7 +542,10 @@ def run(quick: bool = False, duration: Optional[float] = None, steps=None,
     goal = next((r for r in runs if (r['sensors'], r['rate_hz']) == GOAL and 'skipped' not in r), None)
     met = None if goal is None else goal['passed']
     prof = None
-    if profile or (profile is None and met is False):
+    want_profile = profile or (profile is None and met is False)
+    if want_profile and not Path(sys.executable).with_name('py-spy').exists():
+        prof = {'error': f'py-spy not installed beside {sys.executable} (pip install py-spy)'}
+    elif want_profile:
         print(f'live: profiling {GOAL[0]} x {GOAL[1]:g} Hz with py-spy ...', file=sys.stderr, flush=True)
         try:
             prof = run_config(*GOAL, duration, env, profile=True).get('profile')
