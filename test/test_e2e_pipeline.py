@@ -2,7 +2,7 @@
 own process over DDS (localhost discovery, a domain id of its own), the five
 slow protocols in turn at 20 Hz, joint angles against the simulator's truth.
 
-The simulator runs the session 3x faster than real time (same samples, same
+The simulator runs the session 2x faster than real time (same samples, same
 motion per sample: the paper and ecompass methods average over samples, not
 seconds, so their accuracy does not change).
 """
@@ -16,7 +16,7 @@ import pytest
 from wimu_ros.commands.demo import Pipeline
 from wimu_ros.core import evaluate
 
-TIME_SCALE = 3.0
+TIME_SCALE = 2.0
 SESSION_S = 140.0      # the `cycle` protocol: five slow sweeps in turn
 
 
@@ -82,9 +82,12 @@ def test_five_protocols_live_over_dds(tmp_path, ros_env, method):
     assert len(ref) <= samples and len(ref) >= (ts[-1] - ts[0]) * 20 * TIME_SCALE - 2, len(ref)
     # once the graph is connected, every driver sample makes one joint state:
     # count both from the first joint state's stamp on
-    t0 = stamp(est[0])
+    # (from the later of the first joint state and the first raw sample this test saw:
+    # each subscription of this test is discovered on its own)
+    t0 = max(stamp(est[0]), stamp(raw[0]))
     raw_after = sum(stamp(m) >= t0 for m in raw)
-    assert abs(len(est) - raw_after) <= 2, (len(est), raw_after, len(raw))
+    est_after = sum(stamp(m) >= t0 for m in est)
+    assert abs(est_after - raw_after) <= 2, (est_after, raw_after, len(est), len(raw))
     assert len(est) >= 2 * samples - 800, (len(est), received)
     names, est_s = series(est)
     assert names == ['right_shoulder_elevation', 'right_shoulder_direction', 'right_shoulder_rotation',
@@ -93,7 +96,7 @@ def test_five_protocols_live_over_dds(tmp_path, ros_env, method):
     _, ref_s = series(ref)
     ev = evaluate.evaluate_joints(est_s, ref_s, max_gap=0.5)
     print(f'\nmethod {method}, simulated slow protocols at 20 Hz (live, DDS):\n{table(ev)}')
-    print(f'  {len(est)} joint states from {raw_after} driver samples; driver received {received}')
+    print(f'  {est_after} joint states from {raw_after} driver samples; driver received {received}')
     rmse = {d.name: math.degrees(d.stats.rmse) for d in ev.dofs}
     # estimates before the truth was discovered have nothing to compare with
     assert all(d.stats.count >= 0.9 * len(est) for d in ev.dofs)

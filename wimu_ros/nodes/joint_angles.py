@@ -12,6 +12,8 @@ The maths is wimu_ros.core.arm; this node only subscribes and publishes.
 """
 from __future__ import annotations
 
+from collections import deque
+
 import numpy as np
 from geometry_msgs.msg import Vector3Stamped
 from rclpy.node import Node
@@ -51,9 +53,9 @@ class JointAnglesNode(Node):
         cfg = declare_all(self, PARAMS)
         self.definition = resolve_definition(cfg['definition'], cfg['method'])
         self.names = arm.joint_names(cfg['side'])
-        self.latest = {'upper': None, 'forearm': None}
-        self.stamps = {'upper': None, 'forearm': None}
-        self.max_skew = float(cfg['max_skew'])
+        # recent samples per sensor: (stamp ns, rpy or rotation matrix)
+        self.history = {'upper': deque(maxlen=16), 'forearm': deque(maxlen=16)}
+        self.max_skew_ns = int(round(float(cfg['max_skew']) * 1e9))
         self.pub = self.create_publisher(JointState, '/arm/joint_states', QOS)
         ns = cfg['namespace'].rstrip('/')
         for role, sensor in (('upper', cfg['shoulder_sensor']), ('forearm', cfg['elbow_sensor'])):
@@ -68,27 +70,41 @@ class JointAnglesNode(Node):
                                f'and {ns}/{cfg["elbow_sensor"]}')
 
     def on_rpy(self, role: str, msg: Vector3Stamped) -> None:
-        self.latest[role] = np.array([msg.vector.x, msg.vector.y, msg.vector.z])
-        self.stamps[role] = msg.header.stamp
-        self.update(msg.header)
+        self.on_sample(role, msg.header.stamp, np.array([msg.vector.x, msg.vector.y, msg.vector.z]))
 
     def on_imu(self, role: str, msg: Imu) -> None:
         if msg.orientation_covariance[0] == -1.0:
             return  # no orientation in this sample
         o = msg.orientation
-        self.latest[role] = Rotation.from_quat([o.x, o.y, o.z, o.w]).as_matrix()
-        self.stamps[role] = msg.header.stamp
-        self.update(msg.header)
+        self.on_sample(role, msg.header.stamp, Rotation.from_quat([o.x, o.y, o.z, o.w]).as_matrix())
 
-    def update(self, header) -> None:
-        up, fo = self.latest['upper'], self.latest['forearm']
-        if up is None or fo is None:
+    def on_sample(self, role: str, stamp, value) -> None:
+        """One sensor sample in. With max_skew 0, publish with the other sensor's latest
+        sample, stamped as this one. With max_skew > 0, publish once per pair of samples
+        at most max_skew apart, when the second of them arrives (in whatever order DDS
+        delivers the two topics), stamped with the later of the two."""
+        t = stamp.sec * 1_000_000_000 + stamp.nanosec
+        other = 'forearm' if role == 'upper' else 'upper'
+        self.history[role].append((t, value))
+        if not self.history[other]:
             return
-        if self.max_skew > 0.0:
-            su, sf = self.stamps['upper'], self.stamps['forearm']
-            skew = abs((su.sec - sf.sec) + (su.nanosec - sf.nanosec) * 1e-9)
-            if skew > self.max_skew:
+        if self.max_skew_ns == 0:
+            t_other, v_other = self.history[other][-1]
+            out_stamp = stamp
+        else:
+            t_other, v_other = min(self.history[other], key=lambda e: abs(e[0] - t))
+            if abs(t_other - t) > self.max_skew_ns:
                 return
+            out_stamp = stamp if t >= t_other else self._stamp(t_other)
+        up, fo = (value, v_other) if role == 'upper' else (v_other, value)
+        self.publish(out_stamp, up, fo)
+
+    @staticmethod
+    def _stamp(t_ns: int):
+        from builtin_interfaces.msg import Time
+        return Time(sec=t_ns // 1_000_000_000, nanosec=t_ns % 1_000_000_000)
+
+    def publish(self, stamp, up, fo) -> None:
         if self.definition == 'paper':
             angles = arm.paper_joint_angles(up, fo)
         elif self.definition == 'isb':
@@ -96,7 +112,7 @@ class JointAnglesNode(Node):
         else:
             angles = arm.joint_angles(up, fo)
         msg = JointState()
-        msg.header.stamp = header.stamp
+        msg.header.stamp = stamp
         msg.header.frame_id = ''
         msg.name = self.names
         msg.position = [float(a) for a in np.asarray(angles).reshape(5)]
