@@ -2,11 +2,10 @@
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
-import threading
 
 from wimu_ros.bag.recorder import DEFAULT_PATTERNS
+from wimu_ros.commands import print_counts, stderr_log, stop_on_signals
 
 
 def register(subparsers: argparse._SubParsersAction, name: str, help_text: str
@@ -32,28 +31,14 @@ def register(subparsers: argparse._SubParsersAction, name: str, help_text: str
 def run(args: argparse.Namespace) -> int:
     from wimu_ros.bag.recorder import record
 
-    stop = threading.Event()
-
-    def on_signal(signum: int, frame: object) -> None:
-        stop.set()
-
-    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-
-    def log(text: str) -> None:
-        if not args.quiet:
-            print(text, file=sys.stderr, flush=True)
-    try:
-        counts = record(args.out, args.topics or DEFAULT_PATTERNS, args.storage, stop=stop,
-                        duration=args.duration, log=log,
-                        on_ready=lambda: log(f'recording to {args.out}'))
-    except (FileExistsError, ValueError) as exc:
-        print(f'wimu record: {exc}', file=sys.stderr)
-        return 1
-    finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler)
-    width = max([len(t) for t in counts] + [5])
-    for topic in sorted(counts):
-        print(f'{topic:<{width}}  {counts[topic]}')
-    print(f'{"total":<{width}}  {sum(counts.values())}')
+    log = stderr_log(args.quiet)
+    with stop_on_signals() as stop:
+        try:
+            counts = record(args.out, args.topics or DEFAULT_PATTERNS, args.storage, stop=stop,
+                            duration=args.duration, log=log,
+                            on_ready=lambda: log(f'recording to {args.out}'))
+        except (FileExistsError, ValueError) as exc:
+            print(f'wimu record: {exc}', file=sys.stderr)
+            return 1
+    print_counts(counts)
     return 0
