@@ -306,3 +306,84 @@ def test_any_input_gives_finite_unit_quaternion(name, v, dt):
               meth.update(good_a, good_m, np.zeros(3), 0.01)):
         assert np.all(np.isfinite(r.quat)) and np.isclose(np.linalg.norm(r.quat), 1.0)
         assert np.all(np.isfinite([r.pitch, r.yaw, r.roll]))
+
+
+# ---------------------------------------------------------------- one-sample fast path
+
+
+def _as_rows(results):
+    return {'quat': np.array([r.quat for r in results]),
+            **{k: np.array([getattr(r, k) for r in results]) for k in ('pitch', 'yaw', 'roll', 'valid')}}
+
+
+EDGE = st.sampled_from([0.0, -0.0, 1e-300, -1e-5, 3e-5, 1.0, -9.80665, 9.80665, 1e100, 2e100, np.nan, -np.inf])
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.sampled_from([('paper', {}), ('ecompass', {}), ('fused', {}), ('fused', {'preset': 'shimmer'})]),
+       st.sampled_from([1, 3, 5]), st.lists(st.lists(EDGE, min_size=9, max_size=9), min_size=1, max_size=12),
+       st.integers(0, 12), st.sampled_from([0.01, 0.0, np.nan]))
+def test_update_equals_batch_on_edge_inputs(method, n_hist, rows, split, dt):
+    """update() (scalar code) and batch() agree on zeros, -0.0, vertical and parallel fields,
+    missing rows and the fused fallback, also when the two are mixed on one object."""
+    name, params = method
+    good_a, good_m = readings(frames.rotation_from_angles(1.0, 0.5, 0.2))
+    v = np.array(rows + [list(good_a) + list(good_m) + [0.1, 0.0, 0.0]], dtype=float)
+    a, m, g = v[:, 0:3], v[:, 3:6], v[:, 6:9]
+    dts = np.full(len(v), dt)
+    dts[-1] = 0.01
+    s = make_method(name, history_size=n_hist, **params)
+    single = _as_rows([s.update(a[i], m[i], g[i], dts[i]) for i in range(len(v))])
+    b = make_method(name, history_size=n_hist, **params)
+    k = min(split, len(v))
+    first = b.batch(a[:k], m[:k], g[:k], dts[:k]) if k else None
+    mixed = [b.update(a[k], m[k], g[k], dts[k])] if k < len(v) else []
+    rest = b.batch(a[k + 1:], m[k + 1:], g[k + 1:], dts[k + 1:]) if k + 1 < len(v) else None
+    parts = [p for p in (first, _as_rows(mixed) if mixed else None, rest) if p is not None]
+    both = {key: np.concatenate([p[key] for p in parts]) for key in single}
+    for key in ('quat', 'pitch', 'yaw', 'roll'):
+        np.testing.assert_allclose(both[key], single[key], rtol=0, atol=1e-12, err_msg=key)
+    np.testing.assert_array_equal(both['valid'], single['valid'])
+
+
+def test_quat_to_matrix9_equals_scipy():
+    from wimu_ros.core.orientation import quat_to_matrix9
+    rng = np.random.default_rng(5)
+    q = rng.normal(0, 1, (500, 4)) * rng.uniform(1e-3, 1e3, (500, 1))  # not normalised
+    q[:4] = [[0, 0, 0, 1], [1, 0, 0, 0], [0, -1e-9, 0, -2], [1, 1, 1, 1]]
+    mine = np.array([quat_to_matrix9(*row) for row in q]).reshape(-1, 3, 3)
+    np.testing.assert_allclose(mine, Rotation.from_quat(q).as_matrix(), rtol=0, atol=2e-15)
+    np.testing.assert_array_equal(mine[0], np.eye(3))
+
+
+# accel, mag, gyro rows that reach every branch of the methods
+CRAFTED = [
+    [1e100, 1.0, 0.0, 1e-5, 2e-5, 3e-5, 0.1, 0, 0],        # |g_x| > 1, segment vertical, g_y != 0
+    [G0, 0, 0, 1e-5, 2e-5, 3e-5, 0, 0.2, 0],                # pointing up
+    [0.0, -2 * G0, 0.0, 1e-5, 2e-5, 3e-5, 0, 0, 0],         # paper: roll clipped
+    [0.0, 0.0, -G0, 0.0, 3e-5, 0.0, np.nan, 0, 0],          # paper: yaw denominator 0; no gyro
+    [0.0, 0.0, -G0, 0.0, -0.0, 3e-5, 0, 0, 0],              # numerator -0.0
+    [0.0, 0.0, 0.0, 1e-5, 0, 0, 0, 0, 0],                   # zero accel
+    [-0.0, -0.0, -0.0, -0.0, -0.0, -0.0, 0, 0, 0],          # -0.0 everywhere
+    [3.0, 4.0, 5.0, -3e-6, -4e-6, -5e-6, 0, 0, 1.0],        # field parallel to gravity
+    [np.nan, 0, 0, np.inf, 0, 0, 0, 0, 0],                  # nothing usable
+    [-G0, 0, 0, 0.0, 0.0, 0.0, 2e3, 0, 0],                  # hanging, zero field, gyro too fast
+    [1.0, -2.0, 9.0, 2e-5, -1e-5, -4e-5, 0.3, -0.2, 0.1],   # ordinary
+]
+
+
+@pytest.mark.parametrize('n_hist', [1, 2, 5])
+@pytest.mark.parametrize('name,params', [('paper', {}), ('ecompass', {}), ('fused', {}),
+                                         ('fused', {'preset': 'shimmer'})])
+def test_update_equals_batch_on_crafted_rows(name, params, n_hist):
+    v = np.array(CRAFTED * 2 + CRAFTED[::-1], dtype=float)
+    a, m, g = v[:, 0:3], v[:, 3:6], v[:, 6:9]
+    s = make_method(name, history_size=n_hist, **params)
+    single = _as_rows([s.update(a[i], m[i], g[i], 0.01) for i in range(len(v))])
+    out = make_method(name, history_size=n_hist, **params).batch(a, m, g, 0.01)
+    for key in ('quat', 'pitch', 'yaw', 'roll'):
+        np.testing.assert_allclose(out[key], single[key], rtol=0, atol=1e-12, err_msg=key)
+        np.testing.assert_array_equal(np.signbit(out[key]) & (out[key] == 0),
+                                      np.signbit(single[key]) & (single[key] == 0), err_msg=key)
+    np.testing.assert_array_equal(out['valid'], single['valid'])
+    assert single['valid'].any() and (n_hist > 1 or not single['valid'].all())

@@ -23,9 +23,11 @@ are there. No NaN and no exception from bad numbers ever reaches an output.
 """
 from __future__ import annotations
 
+import math
 import re
 from collections import deque
 from dataclasses import dataclass
+from itertools import islice
 from typing import Optional, Union
 
 import numpy as np
@@ -69,14 +71,24 @@ class OrientationResult:
     fallback: bool = False
 
 
-def _one_row(x: Optional[ArrayLike], name: str) -> np.ndarray:
-    """One (3,) sample as a (1, 3) row; None becomes a NaN row (= missing)."""
+Vec3 = tuple[float, float, float]
+Mat9 = tuple[float, float, float, float, float, float, float, float, float]
+"""A 3 x 3 matrix as nine floats, row by row (the one-sample paths)."""
+
+
+def _vec3(x: Optional[ArrayLike], name: str) -> Optional[Vec3]:
+    """One (3,) sample as three floats (None stays None); checks the shape."""
     if x is None:
-        return np.full((1, 3), np.nan)
+        return None
     a = np.asarray(x, dtype=float)
     if a.shape != (3,):
         raise ValueError(f'{name} must have shape (3,), got {a.shape}')
-    return a.reshape(1, 3)
+    return tuple(a.tolist())
+
+
+def _usable(v: Optional[Vec3], limit: float = MAX_ABS) -> bool:
+    """The one-sample twin of ``_finite_rows``."""
+    return v is not None and abs(v[0]) <= limit and abs(v[1]) <= limit and abs(v[2]) <= limit
 
 
 def _rows3(x: Optional[ArrayLike], name: str, n: Optional[int]) -> Optional[np.ndarray]:
@@ -145,13 +157,104 @@ class _History:
         sums = _window_sum(win[k])
         count = np.minimum(k, N)
         mean = sums / np.maximum(count, 1)[:, None]
-        self.rows.extend(new[-N:])
+        self.rows.extend(map(tuple, new[-N:].tolist()))
         return mean, count
+
+    def push(self, v: Optional[Vec3]) -> tuple[Vec3, int]:
+        """One sample (None = missing) in: (window mean, count), the numbers
+        ``means`` gives for a one-row call, summed in the same order."""
+        rows = self.rows
+        if v is not None:
+            rows.append(v)
+        n = len(rows)
+        if n == 0:
+            return (0.0, 0.0, 0.0), 0
+        if n < self.size:  # ``means`` starts from its zero padding (this keeps the sign of -0.0)
+            sx = sy = sz = 0.0
+            rest = iter(rows)
+        else:
+            sx, sy, sz = rows[0]
+            rest = islice(rows, 1, None)
+        for x, y, z in rest:
+            sx += x
+            sy += y
+            sz += z
+        return (sx / n, sy / n, sz / n), n
 
 
 def _quat_from_matrix(R: np.ndarray) -> np.ndarray:
     """(n, 3, 3) rotations -> (n, 4) quaternions (x, y, z, w)."""
     return Rotation.from_matrix(R).as_quat()
+
+
+def _unit1(v: Vec3) -> tuple[Vec3, float]:
+    """One-sample ``_safe_unit``."""
+    norm = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+    if norm > 0:
+        return (v[0] / norm, v[1] / norm, v[2] / norm), norm
+    return (0.0, 0.0, 0.0), norm
+
+
+def _cross1(a: Vec3, b: Vec3) -> Vec3:
+    """np.cross of two 3-vectors, the same products in the same order."""
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def _clip1(x: float) -> float:
+    return -1.0 if x < -1.0 else 1.0 if x > 1.0 else x
+
+
+def _rotation_from_angles1(pitch: float, yaw: float, roll: float) -> Mat9:
+    """One-sample ``frames.rotation_from_angles`` (same expressions)."""
+    sp, cp = math.sin(pitch), math.cos(pitch)
+    sy, cy = math.sin(yaw), math.cos(yaw)
+    sr, cr = math.sin(roll), math.cos(roll)
+    x = (-sp * sy, sp * cy, -cp)
+    z0 = (cp * sy, -cp * cy, -sp)
+    y0 = _cross1(z0, x)
+    ys = tuple(cr * y0[i] + sr * z0[i] for i in range(3))
+    zs = tuple(cr * z0[i] - sr * y0[i] for i in range(3))
+    return (x[0], ys[0], zs[0], x[1], ys[1], zs[1], x[2], ys[2], zs[2])
+
+
+def _angles1(R: Mat9) -> Vec3:
+    """One-sample ``frames.angles_from_rotation``: (pitch, yaw, roll)."""
+    gx, gy, gz = -R[6], -R[7], -R[8]
+    pitch = math.acos(_clip1(gx))
+    if math.hypot(gy, gz) < frames.SINGULAR_SIN_PITCH:
+        return pitch, math.atan2(R[4], R[1]), 0.0
+    return pitch, math.atan2(-R[0], R[3]), math.atan2(gy, gz)
+
+
+def _quat_from_matrix1(R: Mat9) -> np.ndarray:
+    """One-sample ``_quat_from_matrix`` (scipy's branch on the largest of the
+    diagonal and the trace, then normalised), (x, y, z, w)."""
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = R
+    trace = r00 + r11 + r22
+    best = max(r00, r11, r22, trace)
+    if r00 == best:
+        q = (1 - trace + 2 * r00, r10 + r01, r20 + r02, r21 - r12)
+    elif r11 == best:
+        q = (r10 + r01, 1 - trace + 2 * r11, r21 + r12, r02 - r20)
+    elif r22 == best:
+        q = (r20 + r02, r21 + r12, 1 - trace + 2 * r22, r10 - r01)
+    else:
+        q = (r21 - r12, r02 - r20, r10 - r01, 1 + trace)
+    norm = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    return np.array([q[0] / norm, q[1] / norm, q[2] / norm, q[3] / norm])
+
+
+def quat_to_matrix9(x: float, y: float, z: float, w: float) -> Mat9:
+    """Rotation matrix (nine floats, row by row) of one quaternion (x, y, z, w),
+    normalised first: scipy's ``Rotation.from_quat(q).as_matrix()`` without its
+    per-call cost. The quaternion must not be zero."""
+    norm = math.sqrt(x * x + y * y + z * z + w * w)
+    x, y, z, w = x / norm, y / norm, z / norm, w / norm
+    x2, y2, z2, w2 = x * x, y * y, z * z, w * w
+    xy, zw, xz, yw, yz, xw = x * y, z * w, x * z, y * w, y * z, x * w
+    return (x2 - y2 - z2 + w2, 2 * (xy - zw), 2 * (xz + yw),
+            2 * (xy + zw), -x2 + y2 - z2 + w2, 2 * (yz - xw),
+            2 * (xz - yw), 2 * (yz + xw), -x2 - y2 + z2 + w2)
 
 
 def _safe_unit(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -175,10 +278,13 @@ class _MeanMethod:
 
     def update(self, accel: ArrayLike, mag: Optional[ArrayLike] = None,
                gyro: Optional[ArrayLike] = None, dt: float = 0.0) -> OrientationResult:
-        """One sample -> the estimate on the last N samples (gyro, dt unused)."""
-        out = self.batch(_one_row(accel, 'accel'), None if mag is None else _one_row(mag, 'mag'))
-        return OrientationResult(out['quat'][0], float(out['pitch'][0]), float(out['yaw'][0]),
-                                 float(out['roll'][0]), bool(out['valid'][0]))
+        """One sample -> the estimate on the last N samples (gyro, dt unused).
+
+        Scalar code with the same numbers as a one-row ``batch`` (to rounding)."""
+        a, m = _vec3(accel, 'accel'), _vec3(mag, 'mag')
+        a_mean, a_cnt = self._acc.push(a if _usable(a) else None)
+        m_mean, m_cnt = self._mag.push(m if _usable(m) else None)
+        return self._solve1(a_mean, a_cnt > 0, m_mean, m_cnt > 0)
 
     def batch(self, accel: ArrayLike, mag: Optional[ArrayLike],
               gyro: Optional[ArrayLike] = None, dt: Union[float, ArrayLike] = 0.0) -> dict:
@@ -198,6 +304,10 @@ class _MeanMethod:
 
     def _solve(self, a_mean: np.ndarray, has_a: np.ndarray, m_mean: np.ndarray,
                has_m: np.ndarray) -> dict:
+        raise NotImplementedError
+
+    def _solve1(self, a_mean: Vec3, has_a: bool, m_mean: Vec3, has_m: bool) -> OrientationResult:
+        """``_solve`` for one sample."""
         raise NotImplementedError
 
 
@@ -245,6 +355,32 @@ class PaperMethod(_MeanMethod):
         quat = _quat_from_matrix(frames.rotation_from_angles(pitch, yaw, roll))
         return {'quat': quat, 'pitch': pitch, 'yaw': yaw, 'roll': roll, 'valid': valid}
 
+    def _solve1(self, a_mean: Vec3, has_a: bool, m_mean: Vec3, has_m: bool) -> OrientationResult:
+        gx, gy = -a_mean[0] / frames.G0, -a_mean[1] / frames.G0
+        m, m_norm = _unit1(m_mean)
+        pitch = math.acos(_clip1(gx))
+        sp = math.sin(pitch)
+        vertical = abs(sp) < frames.SINGULAR_SIN_PITCH
+        roll = 0.0 if vertical else math.asin(_clip1(gy / sp))
+        num = m[1] * math.cos(roll) - m[2] * math.sin(roll)
+        den = m[0] + self.cos_theta * math.cos(pitch)
+        if den == 0.0:
+            yaw = num if num == 0.0 else math.copysign(math.pi / 2, num)  # np.sign keeps -0.0
+        else:
+            yaw = math.atan(num / den)  # an overflow to inf gives +-pi/2, as in ``_solve``
+        a_norm = _unit1(a_mean)[1]
+        valid = has_a and a_norm > 0 and has_m and m_norm > 0
+        quat = _quat_from_matrix1(_rotation_from_angles1(pitch, yaw, roll))
+        return OrientationResult(quat, pitch, yaw, roll, valid)
+
+
+def _tilt_only1(up: Vec3) -> Mat9:
+    """One-sample ``_tilt_only``."""
+    g = (-up[0], -up[1], -up[2])
+    pitch = math.acos(_clip1(g[0]))
+    roll = 0.0 if math.hypot(g[1], g[2]) < frames.SINGULAR_SIN_PITCH else math.atan2(g[1], g[2])
+    return _rotation_from_angles1(pitch, 0.0, roll)
+
 
 def _tilt_only(up: np.ndarray) -> np.ndarray:
     """Rotations with the attitude of ``up`` (unit, sensor frame) and yaw 0."""
@@ -283,6 +419,22 @@ class EcompassMethod(_MeanMethod):
         pitch, yaw, roll = frames.angles_from_rotation(R)
         return {'quat': _quat_from_matrix(R), 'pitch': pitch, 'yaw': yaw, 'roll': roll,
                 'valid': has_head}
+
+    def _solve1(self, a_mean: Vec3, has_a: bool, m_mean: Vec3, has_m: bool) -> OrientationResult:
+        up, a_norm = _unit1(a_mean)
+        east_raw = _cross1(m_mean, up)
+        e_norm = math.sqrt(east_raw[0] * east_raw[0] + east_raw[1] * east_raw[1] + east_raw[2] * east_raw[2])
+        m_norm = math.sqrt(m_mean[0] * m_mean[0] + m_mean[1] * m_mean[1] + m_mean[2] * m_mean[2])
+        has_up = has_a and a_norm > 0
+        has_head = has_up and has_m and e_norm > _PARALLEL_TOL * m_norm and m_norm > 0
+        if has_head:
+            east = (east_raw[0] / e_norm, east_raw[1] / e_norm, east_raw[2] / e_norm)
+            north = _cross1(up, east)
+            R = east + north + up
+        else:
+            R = _tilt_only1(up if has_up else (-1.0, 0.0, 0.0))
+        pitch, yaw, roll = _angles1(R)
+        return OrientationResult(_quat_from_matrix1(R), pitch, yaw, roll, has_head)
 
 
 def _snake(name: str) -> str:
@@ -404,7 +556,7 @@ class FusedMethod:
         self._ecompass = EcompassMethod(history_size)
         self._vqf: Optional[vqf.VQF] = None
         self._ts: Optional[float] = None
-        self._last_gyro: Optional[np.ndarray] = None
+        self._last_gyro: Optional[Vec3] = None
 
     def reset(self) -> None:
         """Restart the filter and the fallback history."""
@@ -423,18 +575,37 @@ class FusedMethod:
         """The rate VQF applies over each interval (see ``gyro_sampling``); keeps the last sample."""
         if self.gyro_sampling == 'interval':
             return gyro
-        prev = np.concatenate([gyro[:1] if self._last_gyro is None else self._last_gyro[None], gyro[:-1]])
-        self._last_gyro = gyro[-1].copy()
+        prev = np.concatenate([gyro[:1] if self._last_gyro is None else np.array([self._last_gyro]),
+                               gyro[:-1]])
+        self._last_gyro = tuple(gyro[-1].tolist())
         return 0.5 * (prev + gyro)
 
     def update(self, accel: ArrayLike, mag: Optional[ArrayLike] = None,
                gyro: Optional[ArrayLike] = None, dt: float = 0.0) -> OrientationResult:
-        """One sample -> the current VQF estimate (or the ecompass fallback)."""
-        out = self.batch(_one_row(accel, 'accel'), None if mag is None else _one_row(mag, 'mag'),
-                         _one_row(gyro, 'gyro'), np.array([dt], dtype=float))
-        return OrientationResult(out['quat'][0], float(out['pitch'][0]), float(out['yaw'][0]),
-                                 float(out['roll'][0]), bool(out['valid'][0]),
-                                 bool(out['fallback'][0]))
+        """One sample -> the current VQF estimate (or the ecompass fallback).
+
+        Scalar code with the same numbers as a one-row ``batch`` (to rounding)."""
+        a, m, g = _vec3(accel, 'accel'), _vec3(mag, 'mag'), _vec3(gyro, 'gyro')
+        dt = float(dt)
+        a_ok, m_ok = _usable(a), _usable(m)
+        ec = self._ecompass
+        a_mean, a_cnt = ec._acc.push(a if a_ok else None)
+        m_mean, m_cnt = ec._mag.push(m if m_ok else None)
+        if not (_usable(g, MAX_GYRO) and math.isfinite(dt) and dt > 0):
+            res = ec._solve1(a_mean, a_cnt > 0, m_mean, m_cnt > 0)
+            res.fallback = True
+            return res
+        f = self._filter(dt)
+        if self.gyro_sampling == 'instant':
+            prev = g if self._last_gyro is None else self._last_gyro
+            self._last_gyro = g
+            g = (0.5 * (prev[0] + g[0]), 0.5 * (prev[1] + g[1]), 0.5 * (prev[2] + g[2]))
+        scale = dt / self._ts
+        f.update(np.array([g[0] * scale, g[1] * scale, g[2] * scale]),
+                 np.array(a if a_ok else (0.0, 0.0, 0.0)), np.array(m if m_ok else (0.0, 0.0, 0.0)))
+        w, x, y, z = f.getQuat9D().tolist()
+        pitch, yaw, roll = _angles1(quat_to_matrix9(x, y, z, w))
+        return OrientationResult(np.array([x, y, z, w]), pitch, yaw, roll, a_ok and m_ok)
 
     def batch(self, accel: ArrayLike, mag: Optional[ArrayLike], gyro: Optional[ArrayLike],
               dt: Union[float, ArrayLike]) -> dict:
