@@ -5,8 +5,13 @@
 (``--minutes``, default 60; written once into a temporary folder with the
 package's own bag writer, ``bag.simulated.write_session``); its peak RSS is
 the kernel's ``ru_maxrss`` of that child (``os.wait4``), its time the wall
-clock. The nodes' figures (VmRSS when ready and after the live run, VmHWM)
-come from ``benchmarks/live.py`` (``summary`` merges both into one table).
+clock. The child is started by a small launcher process (``LAUNCHER``), not
+by this one: on Linux a child's ru_maxrss starts from the RSS of the process
+it was forked from (exec keeps the old image's high-water mark), so a child
+of this script, which holds the simulated session, would report this
+script's size instead of its own. The nodes' figures (VmRSS when ready and
+after the live run, VmHWM) come from ``benchmarks/live.py`` (``summary``
+merges both into one table).
 """
 from __future__ import annotations
 
@@ -41,18 +46,36 @@ def simulated_bag(folder: Path, minutes: float, gyro: bool = False) -> Path:
     return path
 
 
+LAUNCHER = """
+import json, os, subprocess, sys, time
+t0 = time.perf_counter()
+p = subprocess.Popen(sys.argv[2:], stdout=subprocess.DEVNULL)
+_, status, usage = os.wait4(p.pid, 0)
+with open(sys.argv[1], 'w') as f:
+    json.dump({'seconds': time.perf_counter() - t0, 'peak_rss_kib': usage.ru_maxrss,
+               'cpu_seconds': usage.ru_utime + usage.ru_stime,
+               'returncode': os.waitstatus_to_exitcode(status)}, f)
+"""
+"""Runs argv[2:] and writes its wall time and rusage to argv[1]: a process of a few MiB,
+so the child's ru_maxrss is its own peak, not the size of whoever started the benchmark."""
+
+
 def measured_run(cmd: list[str], env: Optional[dict] = None) -> dict:
-    """Run ``cmd``; wall seconds, peak RSS (KiB) of that child, exit status, stderr tail."""
-    with tempfile.TemporaryFile() as err:
-        t0 = time.perf_counter()
-        p = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=err)
-        _, status, usage = os.wait4(p.pid, 0)
-        wall = time.perf_counter() - t0
-        p.returncode = os.waitstatus_to_exitcode(status)
+    """Run ``cmd`` (through ``LAUNCHER``); wall seconds, peak RSS (KiB) of that child, exit
+    status, stderr tail."""
+    with tempfile.TemporaryDirectory(prefix='wimu-bench-run-') as tmp, \
+            tempfile.TemporaryFile() as err:
+        result = Path(tmp) / 'rusage.json'
+        p = subprocess.run([sys.executable, '-I', '-c', LAUNCHER, str(result), *cmd], env=env,
+                           stdout=subprocess.DEVNULL, stderr=err, check=False)
         err.seek(0)
         tail = err.read().decode(errors='replace')[-2000:]
-    return {'seconds': wall, 'peak_rss_kib': int(usage.ru_maxrss), 'cpu_seconds': usage.ru_utime + usage.ru_stime,
-            'returncode': p.returncode, 'stderr': tail}
+        if not result.exists():
+            return {'seconds': 0.0, 'peak_rss_kib': 0, 'cpu_seconds': 0.0,
+                    'returncode': p.returncode, 'stderr': tail + '\nlauncher failed'}
+        res = json.loads(result.read_text())
+    res['stderr'] = tail
+    return res
 
 
 def wimu_process(bag: Path, workdir: Path, extra: tuple[str, ...] = ()) -> dict:

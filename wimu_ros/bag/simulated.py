@@ -6,20 +6,29 @@ sensor topics hold exactly what the driver node publishes for those bytes:
 ``/wimu/<sensor>/imu/mag`` and ``imu/data_raw`` per sample, ``/wimu/raw``
 (WimuPacket) per packet when that type is installed, and
 ``/reference/joint_states`` (the true joint angles) per sample instant.
+
+Long sessions are simulated and written in chunks (``session_chunks``), so
+memory stays flat however long the recording.
 """
 from __future__ import annotations
 
+import itertools
+from collections.abc import Iterable, Iterator
 from pathlib import Path
+from typing import Any
 
 from wimu_ros.bag import writer as wr
 from wimu_ros.bag.typestore import WIMU_PACKET, has_type
 from wimu_ros.core.driver_core import DriverCore
 from wimu_ros.core.layout import PacketDecoder
-from wimu_ros.core.simulate import Session
+from wimu_ros.core.simulate import ArmTrajectory, Session, sample_times, simulate_session
 
 REFERENCE_TOPIC = '/reference/joint_states'
 DEFAULT_T0 = 1_700_000_000.0
 """Default session start (epoch seconds) so stamps look like a real recording."""
+CHUNK_SECONDS = 60.0
+"""Longest stretch ``session_chunks`` simulates at once (a session up to this long is
+one ``simulate_session``)."""
 
 
 def sensor_topics(name: str) -> tuple[str, str]:
@@ -27,40 +36,86 @@ def sensor_topics(name: str) -> tuple[str, str]:
     return f'/wimu/{name}/imu/data_raw', f'/wimu/{name}/imu/mag'
 
 
-def write_session(out: str | Path, session: Session, t0: float = DEFAULT_T0,
-                  storage: str = 'sqlite3', raw: bool = True) -> dict[str, int]:
-    """Write ``session`` to a new bag; returns messages per topic.
+def session_chunks(protocol: str = 'free', duration: float | None = None, rate_hz: float = 20.0,
+                   chunk_seconds: float = CHUNK_SECONDS, **kwargs: Any) -> Iterator[Session]:
+    """One session of ``duration`` s (default: the protocol's) as consecutive chunks.
 
-    Bag (log) times equal the header stamps. ``raw`` adds /wimu/raw when
+    ``kwargs`` go to ``simulate_session``. Together the chunks hold exactly the
+    samples of ``simulate_session(protocol, duration, rate_hz, ...)``, on one
+    continuous trajectory with continuing packet numbers; the first chunk
+    equals the first ``chunk_seconds`` of that session, later ones draw their
+    own noise (``simulate_session(chunk=k)``). Same arguments, same chunks.
+    """
+    if duration is None:
+        duration = ArmTrajectory(protocol, kwargs.get('speed', 'slow'), kwargs.get('side', 'right'),
+                                 kwargs.get('heading', 0.0), kwargs.get('start_rest')).default_duration
+    total = len(sample_times(duration, rate_hz))
+    per = int(chunk_seconds * rate_hz + 1e-9)
+    if per < 1:
+        raise ValueError(f'chunk_seconds {chunk_seconds} at {rate_hz} Hz holds no sample')
+    if total <= per:
+        yield simulate_session(protocol, duration, rate_hz, **kwargs)
+        return
+    numbers: int | dict[int, int] = kwargs.pop('packet_start', 0)
+    start = float(kwargs.pop('t0', 0.0))
+    for k, first in enumerate(range(0, total, per)):
+        n = min(per, total - first)
+        s = simulate_session(protocol, n / rate_hz, rate_hz, t0=start + first / rate_hz,
+                             packet_start=numbers, chunk=k, **kwargs)
+        numbers = {nid: int(r.packet_number[-1]) + 1 for nid, r in s.raw.items()}
+        yield s
+        del s  # before the next chunk is simulated
+
+
+def write_session(out: str | Path, session: Session | Iterable[Session], t0: float = DEFAULT_T0,
+                  storage: str = 'sqlite3', raw: bool = True) -> dict[str, int]:
+    """Write a session (or its consecutive chunks, in order) to a new bag; messages per topic.
+
+    Bag (log) times equal the header stamps. One driver core decodes all
+    chunks, as one live driver would. ``raw`` adds /wimu/raw when
     WimuPacket.msg is installed (silently skipped otherwise: see
     ``has_type(WIMU_PACKET)``).
     """
-    names = {s.node_id: s.name for s in session.sensors}
-    core = DriverCore(PacketDecoder.from_config(), names, session.rate_hz)
+    chunks = iter([session] if isinstance(session, Session) else session)
+    first = next(chunks, None)
+    if first is None:
+        raise ValueError(f'{out}: no session to write')
+    names = {s.node_id: s.name for s in first.sensors}
+    core = DriverCore(PacketDecoder.from_config(), names, first.rate_hz)
     with_raw = raw and has_type(WIMU_PACKET)
-    reference = iter(zip(session.t, session.angles))
-    next_ref = next(reference, None)
-    joint_names = session.joint_names
+    joint_names = first.joint_names
+    chunks = itertools.chain([first], chunks)
+    del first  # each chunk is freed once written
     with wr.BagWriter(out, storage) as bag:
-        def write_reference_until(t: float | None) -> None:
-            nonlocal next_ref
-            while next_ref is not None and (t is None or next_ref[0] <= t):
-                stamp = wr.seconds_to_ns(t0 + float(next_ref[0]))
-                bag.write(REFERENCE_TOPIC, wr.JOINT_STATE, stamp,
-                          wr.joint_state_msg(stamp, joint_names, next_ref[1]))
-                next_ref = next(reference, None)
-
-        for item in session.wire:
-            write_reference_until(item.t)
-            for r in core.feed(item.data, t0 + item.t):
-                stamp = wr.seconds_to_ns(r.stamp)
-                data_raw, mag = sensor_topics(r.sensor)
-                if with_raw and r.sample_index == 0:
-                    bag.write(wr.RAW_TOPIC, WIMU_PACKET, stamp,
-                              wr.wimu_packet_msg(stamp, r.frame_id, r.packet, r.raw))
-                if r.mag is not None:
-                    bag.write(mag, wr.MAG, stamp, wr.mag_msg(stamp, r.frame_id, r.mag))
-                bag.write(data_raw, wr.IMU, stamp,
-                          wr.imu_msg(stamp, r.frame_id, r.accel, r.gyro))
-        write_reference_until(None)
+        for part in chunks:
+            _write_chunk(bag, core, part, t0, joint_names, with_raw)
+            del part  # before the next chunk is simulated
         return dict(bag.counts)
+
+
+def _write_chunk(bag: wr.BagWriter, core: DriverCore, part: Session, t0: float,
+                 joint_names: list[str], with_raw: bool) -> None:
+    """One chunk's wire bytes through the driver core, with its reference joint states."""
+    reference = iter(zip(part.t, part.angles))
+    next_ref = next(reference, None)
+
+    def write_reference_until(t: float | None) -> None:
+        nonlocal next_ref
+        while next_ref is not None and (t is None or next_ref[0] <= t):
+            stamp = wr.seconds_to_ns(t0 + float(next_ref[0]))
+            bag.write(REFERENCE_TOPIC, wr.JOINT_STATE, stamp,
+                      wr.joint_state_msg(stamp, joint_names, next_ref[1]))
+            next_ref = next(reference, None)
+
+    for item in part.wire:
+        write_reference_until(item.t)
+        for r in core.feed(item.data, t0 + item.t):
+            stamp = wr.seconds_to_ns(r.stamp)
+            data_raw, mag = sensor_topics(r.sensor)
+            if with_raw and r.sample_index == 0:
+                bag.write(wr.RAW_TOPIC, WIMU_PACKET, stamp,
+                          wr.wimu_packet_msg(stamp, r.frame_id, r.packet, r.raw))
+            if r.mag is not None:
+                bag.write(mag, wr.MAG, stamp, wr.mag_msg(stamp, r.frame_id, r.mag))
+            bag.write(data_raw, wr.IMU, stamp, wr.imu_msg(stamp, r.frame_id, r.accel, r.gyro))
+    write_reference_until(None)

@@ -18,7 +18,9 @@ def register(subparsers: argparse._SubParsersAction, name: str, help_text: str
     p.add_argument('--protocol', choices=PROTOCOLS, default='free', help='movement (default free)')
     p.add_argument('--speed', choices=SPEEDS, default='slow', help='protocol speed (default slow)')
     p.add_argument('--duration', type=float, default=None, metavar='S',
-                   help="seconds (default: the protocol's own length)")
+                   help="seconds (default: the protocol's own length); simulated and written "
+                   'in chunks (bag.simulated.CHUNK_SECONDS), each with its own noise stream, so '
+                   'memory stays flat')
     p.add_argument('--rate', type=float, default=20.0, metavar='HZ', help='sample rate (default 20)')
     p.add_argument('--sensors', type=int, default=2, metavar='N',
                    help='sensors: 1 upper_arm, 2 forearm, more alternate (default 2)')
@@ -36,17 +38,17 @@ def register(subparsers: argparse._SubParsersAction, name: str, help_text: str
 
 
 def run(args: argparse.Namespace) -> int:
-    from wimu_ros.bag.simulated import DEFAULT_T0, write_session
-    from wimu_ros.core.simulate import Faults, simulate_session
+    from wimu_ros.bag.simulated import DEFAULT_T0, session_chunks, write_session
+    from wimu_ros.core.simulate import Faults
 
     if not 0.0 <= args.drop < 1.0:
         print(f'wimu simulate: --drop {args.drop}: must be in [0, 1)', file=sys.stderr)
         return 2
     try:
-        session = simulate_session(args.protocol, args.duration, args.rate, args.sensors,
-                                   gyro=args.gyro, seed=args.seed, side=args.side,
-                                   faults=Faults(drop_prob=args.drop), speed=args.speed)
-        counts = write_session(args.out, session, DEFAULT_T0 if args.t0 is None else args.t0,
+        chunks = session_chunks(args.protocol, args.duration, args.rate, sensors=args.sensors,
+                                gyro=args.gyro, seed=args.seed, side=args.side,
+                                faults=Faults(drop_prob=args.drop), speed=args.speed)
+        counts = write_session(args.out, chunks, DEFAULT_T0 if args.t0 is None else args.t0,
                                args.storage, raw=not args.no_raw)
     except (FileExistsError, ValueError) as exc:
         print(f'wimu simulate: {exc}', file=sys.stderr)
