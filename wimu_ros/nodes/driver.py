@@ -16,6 +16,7 @@ import queue
 import threading
 import time
 
+import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -29,6 +30,9 @@ from wimu_ros.nodes.params import (Param, ParameterValueError, declare_all, pars
 
 # deep queues: a busy machine may stall a subscriber for a moment; nothing is lost
 QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+ZERO3 = (0.0, 0.0, 0.0)
+ZERO9 = np.zeros(9)
+UNKNOWN = np.array([-1.0] + [0.0] * 8)  # REP 145: covariance [0] = -1 means "not measured"
 BAUDS = (9600, 19200, 38400, 57600, 115200, 230400, 460800, 921600)
 
 PARAMS = [
@@ -157,6 +161,8 @@ class DriverNode(Node):
         self.create_timer(1.0, self.publish_diagnostics)
         self.raw_writer = RawBagThread(cfg['raw_bag'], self.get_logger()) if cfg['raw_bag'] else None
         self.published = 0
+        self._imu_msg, self._mag_msg = Imu(), MagneticField()
+        self._imu_msg.orientation_covariance = UNKNOWN
         self.link = self._make_link()
         self.link.start()
 
@@ -206,6 +212,10 @@ class DriverNode(Node):
         self.publish(readings)
 
     def publish(self, readings) -> None:
+        """Readings -> messages, from the link thread only (so the two message
+        objects can be reused: every field is set for each reading and publish
+        copies them out)."""
+        imu, mag = self._imu_msg, self._mag_msg
         for r in readings:
             pub_imu, pub_mag = self._sensor_pubs(r.sensor)
             sec = int(r.stamp)
@@ -213,25 +223,18 @@ class DriverNode(Node):
             if nsec >= 1_000_000_000:
                 sec, nsec = sec + 1, nsec - 1_000_000_000
             if r.mag is not None:
-                mag = MagneticField()
                 mag.header.stamp.sec, mag.header.stamp.nanosec = sec, nsec
                 mag.header.frame_id = r.frame_id
-                mag.magnetic_field.x, mag.magnetic_field.y, mag.magnetic_field.z = (float(v) for v in r.mag)
+                f = mag.magnetic_field
+                f.x, f.y, f.z = r.mag.tolist()
                 pub_mag.publish(mag)
-            imu = Imu()
             imu.header.stamp.sec, imu.header.stamp.nanosec = sec, nsec
             imu.header.frame_id = r.frame_id
-            imu.orientation_covariance[0] = -1.0
-            if r.gyro is None:
-                imu.angular_velocity_covariance[0] = -1.0
-            else:
-                imu.angular_velocity.x, imu.angular_velocity.y, imu.angular_velocity.z = (
-                    float(v) for v in r.gyro)
-            if r.accel is None:
-                imu.linear_acceleration_covariance[0] = -1.0
-            else:
-                a = imu.linear_acceleration
-                a.x, a.y, a.z = (float(v) for v in r.accel)
+            w, a = imu.angular_velocity, imu.linear_acceleration
+            w.x, w.y, w.z = ZERO3 if r.gyro is None else r.gyro.tolist()
+            imu.angular_velocity_covariance = UNKNOWN if r.gyro is None else ZERO9
+            a.x, a.y, a.z = ZERO3 if r.accel is None else r.accel.tolist()
+            imu.linear_acceleration_covariance = UNKNOWN if r.accel is None else ZERO9
             pub_imu.publish(imu)
             if self.raw_writer is not None and r.sample_index == 0:
                 self.raw_writer.put(r)

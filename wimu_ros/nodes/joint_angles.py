@@ -18,7 +18,6 @@ import numpy as np
 from geometry_msgs.msg import Vector3Stamped
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
-from scipy.spatial.transform import Rotation
 from sensor_msgs.msg import Imu, JointState
 
 from wimu_ros.core import arm
@@ -73,10 +72,11 @@ class JointAnglesNode(Node):
         self.on_sample(role, msg.header.stamp, np.array([msg.vector.x, msg.vector.y, msg.vector.z]))
 
     def on_imu(self, role: str, msg: Imu) -> None:
-        if msg.orientation_covariance[0] == -1.0:
-            return  # no orientation in this sample
         o = msg.orientation
-        self.on_sample(role, msg.header.stamp, Rotation.from_quat([o.x, o.y, o.z, o.w]).as_matrix())
+        if msg.orientation_covariance[0] == -1.0 or not (o.x or o.y or o.z or o.w):
+            return  # no orientation in this sample
+        R = np.array(core_orientation.quat_to_matrix9(o.x, o.y, o.z, o.w)).reshape(3, 3)
+        self.on_sample(role, msg.header.stamp, R)
 
     def on_sample(self, role: str, stamp, value) -> None:
         """One sensor sample in. With max_skew 0, publish with the other sensor's latest
@@ -115,7 +115,7 @@ class JointAnglesNode(Node):
         msg.header.stamp = stamp
         msg.header.frame_id = ''
         msg.name = self.names
-        msg.position = [float(a) for a in np.asarray(angles).reshape(5)]
+        msg.position = np.asarray(angles, dtype=float).reshape(5).tolist()
         self.pub.publish(msg)
         self.count += 1
 

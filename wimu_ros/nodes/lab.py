@@ -4,13 +4,18 @@ Takes the same parameters as the three nodes (``--ros-args -p ...`` applies to
 all three; a params file addresses each by its node name: wimu_driver,
 wimu_orientation, wimu_joint_angles). Messages between them still go through
 DDS topics, so other programs see the same graph as with separate processes.
+
+One SingleThreadedExecutor runs the orientation and joint_angles callbacks
+(and the driver's diagnostics timer); the driver's link thread decodes and
+publishes on its own. rclpy's MultiThreadedExecutor spun at 100 % of a core
+here and fell seconds behind at 2 x 20 Hz (benchmarks/live.py --lab).
 """
 from __future__ import annotations
 
 import sys
 
 import rclpy
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
 from wimu_ros.nodes.params import ParameterValueError, init_rclpy, spin_until_interrupted
 
@@ -22,7 +27,7 @@ def main(args=None) -> int:
 
     init_rclpy(args)
     nodes = []
-    executor = MultiThreadedExecutor(num_threads=3)
+    executor = SingleThreadedExecutor()
     try:
         for cls in (DriverNode, OrientationNode, JointAnglesNode):
             nodes.append(cls())

@@ -27,6 +27,8 @@ QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
 # orientation uncertainty we report (rad^2 on the diagonal); the ecompass and
 # fused methods are within a few degrees on slow motion (see README table)
 ORIENTATION_VAR = math.radians(2.0) ** 2
+VALID_COVARIANCE = np.diag([ORIENTATION_VAR] * 3).ravel()
+NO_ORIENTATION = np.array([-1.0] + [0.0] * 8)  # REP 145: no orientation in this message
 
 PARAMS = [
     Param('sensors', ['1:upper_arm', '2:forearm'], "sensors as 'NODE_ID:NAME' (or NAME)"),
@@ -47,8 +49,8 @@ def stamp_ns(header) -> int:
     return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
 
 
-def vec3(v) -> np.ndarray:
-    return np.array([v.x, v.y, v.z], dtype=float)
+def vec3(v) -> tuple[float, float, float]:
+    return (v.x, v.y, v.z)
 
 
 class SensorTrack:
@@ -66,6 +68,7 @@ class SensorTrack:
         self.pub_rpy = node.create_publisher(Vector3Stamped, f'{prefix}/rpy', QOS)
         node.create_subscription(Imu, f'{prefix}/imu/data_raw', self.on_imu, QOS)
         node.create_subscription(MagneticField, f'{prefix}/imu/mag', self.on_mag, QOS)
+        self.rpy = Vector3Stamped()  # one message object reused (publish copies it out)
         self.count = 0
 
     def on_imu(self, msg: Imu) -> None:
@@ -83,23 +86,16 @@ class SensorTrack:
         mag = None if pair.mag is None else vec3(pair.mag.magnetic_field)
         dt = self.dt(pair.stamp * 1e-9)
         res = self.method.update(accel, mag, gyro, dt)
-        out = Imu()
-        out.header = imu.header
-        q = res.quat
-        out.orientation.x, out.orientation.y, out.orientation.z, out.orientation.w = (float(c) for c in q)
-        if res.valid:
-            out.orientation_covariance = [ORIENTATION_VAR, 0.0, 0.0, 0.0, ORIENTATION_VAR, 0.0,
-                                          0.0, 0.0, ORIENTATION_VAR]
-        else:
-            out.orientation_covariance[0] = -1.0
-        out.angular_velocity = imu.angular_velocity
-        out.angular_velocity_covariance = imu.angular_velocity_covariance
-        out.linear_acceleration = imu.linear_acceleration
-        out.linear_acceleration_covariance = imu.linear_acceleration_covariance
-        self.pub_imu.publish(out)
-        rpy = Vector3Stamped()
+        # the input message goes out again with its orientation filled in: header, rates,
+        # accelerations and their covariances are the input's, the orientation is all new
+        o = imu.orientation
+        o.x, o.y, o.z, o.w = res.quat.tolist()
+        imu.orientation_covariance = VALID_COVARIANCE if res.valid else NO_ORIENTATION
+        self.pub_imu.publish(imu)
+        rpy = self.rpy
         rpy.header = imu.header
-        rpy.vector.x, rpy.vector.y, rpy.vector.z = float(res.pitch), float(res.yaw), float(res.roll)
+        v = rpy.vector
+        v.x, v.y, v.z = res.pitch, res.yaw, res.roll
         self.pub_rpy.publish(rpy)
         self.count += 1
 
