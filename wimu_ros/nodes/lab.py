@@ -5,7 +5,7 @@ all three; a params file addresses each by its node name: wimu_driver,
 wimu_orientation, wimu_joint_angles). Messages between them still go through
 DDS topics, so other programs see the same graph as with separate processes.
 
-One SingleThreadedExecutor runs the orientation and joint_angles callbacks
+One executor (params.make_executor) runs the orientation and joint_angles callbacks
 (and the driver's diagnostics timer); the driver's link thread decodes and
 publishes on its own. rclpy's MultiThreadedExecutor spun at 100 % of a core
 here and fell seconds behind at 2 x 20 Hz (benchmarks/live.py --lab).
@@ -15,9 +15,9 @@ from __future__ import annotations
 import sys
 
 import rclpy
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException
 
-from wimu_ros.nodes.params import ParameterValueError, init_rclpy, spin_until_interrupted
+from wimu_ros.nodes.params import ParameterValueError, init_rclpy, make_executor, spin_until_interrupted
 
 
 def main(args=None) -> int:
@@ -27,7 +27,7 @@ def main(args=None) -> int:
 
     init_rclpy(args)
     nodes = []
-    executor = SingleThreadedExecutor()
+    executor = make_executor()
     try:
         for cls in (DriverNode, OrientationNode, JointAnglesNode):
             nodes.append(cls())

@@ -124,17 +124,36 @@ def init_rclpy(args=None) -> None:
     signal.signal(signal.SIGTERM, lambda signum, frame: STOP.set())
 
 
+def make_executor():
+    """The executor every wimu_ros node spins with: one SingleThreadedExecutor.
+
+    (rclpy's MultiThreadedExecutor used a whole core and fell behind at the
+    paper's 2 x 20 Hz; the experimental EventsExecutor is much cheaper per
+    message but hung in our spin loop, see the notes in benchmarks/README.md.)
+    """
+    from rclpy.executors import SingleThreadedExecutor
+
+    return SingleThreadedExecutor()
+
+
 def spin_until_interrupted(node_or_executor) -> None:
-    """Spin in short waits until SIGINT/SIGTERM (or rclpy shutdown)."""
+    """Spin in short waits until SIGINT/SIGTERM (or rclpy shutdown).
+
+    Takes an executor (anything with spin_once) or a node, which then gets
+    ``make_executor()``.
+    """
     import rclpy
-    from rclpy.executors import Executor, SingleThreadedExecutor
 
     executor = node_or_executor
-    if not isinstance(executor, Executor):
-        executor = SingleThreadedExecutor()
+    if not hasattr(executor, 'spin_once'):
+        executor = make_executor()
         executor.add_node(node_or_executor)
-    while rclpy.ok() and not (STOP is not None and STOP.is_set()):
-        executor.spin_once(timeout_sec=0.2)
+    try:
+        while rclpy.ok() and not (STOP is not None and STOP.is_set()):
+            executor.spin_once(timeout_sec=0.2)
+    finally:
+        if executor is not node_or_executor:
+            executor.shutdown()
 
 
 def run_node(factory: Callable[[], Any], args=None) -> int:
