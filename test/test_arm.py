@@ -180,3 +180,16 @@ def test_isb_finite_and_elevation_continuous_through_the_poles():
     out = arm.isb_joint_angles(R1, R2)
     assert np.all(np.isfinite(out)) and out[4] == 0.0
     assert out[3] == pytest.approx(0.7 + 0.4, abs=1e-9)
+
+
+def test_angles_for_dispatches_each_definition_and_refuses_others():
+    R1 = frames.rotation_from_angles(1.2, 0.3, -0.4)
+    R2 = frames.forearm_rotation(R1, 0.9, 0.5)
+    rpy1 = np.array(frames.angles_from_rotation(R1))
+    rpy2 = np.array(frames.angles_from_rotation(R2))
+    np.testing.assert_array_equal(arm.angles_for('exact', R1, R2), arm.joint_angles(R1, R2))
+    np.testing.assert_array_equal(arm.angles_for('paper', rpy1, rpy2), arm.paper_joint_angles(rpy1, rpy2))
+    np.testing.assert_array_equal(arm.angles_for('isb', R1, R2, 'left'),
+                                  arm.isb_joint_angles(R1, R2, side='left'))
+    with pytest.raises(ValueError, match='allowed: paper, exact, isb'):
+        arm.angles_for('auto', R1, R2)

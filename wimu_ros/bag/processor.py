@@ -149,8 +149,10 @@ class SensorTrack:
 class JointMerger:
     """Merges two sensors' orientation streams into joint angles in stamp order."""
 
-    def __init__(self, definition: str, names: list[str], max_queue: int, max_skew: float = 0.0) -> None:
+    def __init__(self, definition: str, names: list[str], max_queue: int, max_skew: float = 0.0,
+                 side: str = 'right') -> None:
         self.definition = definition
+        self.side = side
         self.names = names
         self.max_queue = max_queue
         self.max_skew_ns = int(round(max_skew * 1e9))
@@ -199,12 +201,7 @@ class JointMerger:
         if not stamps:
             return []
         U, F = np.asarray(ups), np.asarray(fos)
-        if self.definition == 'paper':
-            angles = arm.paper_joint_angles(U, F)
-        elif self.definition == 'isb':
-            angles = arm.isb_joint_angles(U, F)
-        else:
-            angles = arm.joint_angles(U, F)
+        angles = arm.angles_for(self.definition, U, F, self.side)
         return list(zip(stamps, logs, np.asarray(angles).reshape(-1, 5)))
 
 
@@ -287,7 +284,8 @@ def process(inp: str | Path, out: str | Path, opts: ProcessOptions | None = None
         if len(roles) < 2:
             report.notes.append(f'no joint angles: need sensors {opts.shoulder_sensor!r} and '
                                 f'{opts.elbow_sensor!r}, have {sorted(by_name)}')
-        merger = JointMerger(definition, arm.joint_names(opts.side), 4 * opts.chunk, opts.max_skew)
+        merger = JointMerger(definition, arm.joint_names(opts.side), 4 * opts.chunk, opts.max_skew,
+                             opts.side)
         inputs: dict[str, tuple[SensorTrack, str]] = {}
         written = {JOINT_TOPIC} if len(roles) == 2 else set()
         for p, track in tracks.items():

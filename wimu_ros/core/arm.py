@@ -166,3 +166,19 @@ def isb_joint_angles(R_upper, R_forearm, R_thorax=None, heading: float = 0.0,
     plane, elev, axial = _isb_shoulder(R_sh)
     flex, pron = _isb_elbow(R_el)
     return np.stack(np.broadcast_arrays(elev, plane, axial, flex, pron), axis=-1)
+
+
+DEFINITIONS = ('paper', 'exact', 'isb')
+
+
+def angles_for(definition: str, upper, forearm, side: str = 'right') -> np.ndarray:
+    """The five joint angles by ``definition``, the one rule of the node, ``wimu process``
+    and the benchmarks: ``paper`` takes the two sensors' (pitch, yaw, roll), ``exact``
+    and ``isb`` their orientations (rotation matrices or xyzw quaternions)."""
+    if definition == 'paper':
+        return paper_joint_angles(upper, forearm)
+    if definition == 'isb':
+        return isb_joint_angles(upper, forearm, side=side)
+    if definition == 'exact':
+        return joint_angles(upper, forearm)
+    raise ValueError(f'unknown joint angle definition {definition!r}; allowed: {", ".join(DEFINITIONS)}')

@@ -229,12 +229,11 @@ def combine_joints(upper: SensorTrack, forearm: SensorTrack, definition: str, n_
         close = np.abs(upper.stamp[iu] - forearm.stamp[jf]) <= max_skew
         events, iu, jf, from_upper, t = events[close], iu[close], jf[close], from_upper[close], t[close]
     if definition == 'paper':
-        angles = arm.paper_joint_angles(upper.rpy[iu], forearm.rpy[jf])
+        angles = arm.angles_for('paper', upper.rpy[iu], forearm.rpy[jf])
     else:
         Ru = Rotation.from_quat(upper.quat[iu]).as_matrix() if len(iu) else np.zeros((0, 3, 3))
         Rf = Rotation.from_quat(forearm.quat[jf]).as_matrix() if len(jf) else np.zeros((0, 3, 3))
-        fn = arm.isb_joint_angles if definition == 'isb' else arm.joint_angles
-        angles = fn(Ru, Rf).reshape(-1, 5)
+        angles = arm.angles_for(definition, Ru, Rf, side).reshape(-1, 5)
     trigger = np.where(from_upper, upper_name, forearm_name)
     return JointSeries(t, np.asarray(angles).reshape(-1, 5), trigger, arm.joint_names(side))
 

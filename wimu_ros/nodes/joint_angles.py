@@ -51,6 +51,7 @@ class JointAnglesNode(Node):
         super().__init__('wimu_joint_angles', **kwargs)
         cfg = declare_all(self, PARAMS)
         self.definition = resolve_definition(cfg['definition'], cfg['method'])
+        self.side = cfg['side']
         self.names = arm.joint_names(cfg['side'])
         # recent samples per sensor: (stamp ns, rpy or rotation matrix)
         self.history = {'upper': deque(maxlen=16), 'forearm': deque(maxlen=16)}
@@ -105,12 +106,7 @@ class JointAnglesNode(Node):
         return Time(sec=t_ns // 1_000_000_000, nanosec=t_ns % 1_000_000_000)
 
     def publish(self, stamp, up, fo) -> None:
-        if self.definition == 'paper':
-            angles = arm.paper_joint_angles(up, fo)
-        elif self.definition == 'isb':
-            angles = arm.isb_joint_angles(up, fo)
-        else:
-            angles = arm.joint_angles(up, fo)
+        angles = arm.angles_for(self.definition, up, fo, self.side)
         msg = JointState()
         msg.header.stamp = stamp
         msg.header.frame_id = ''
