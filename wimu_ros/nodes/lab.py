@@ -14,10 +14,7 @@ from __future__ import annotations
 
 import sys
 
-import rclpy
-from rclpy.executors import ExternalShutdownException
-
-from wimu_ros.nodes.params import ParameterValueError, init_rclpy, make_executor, spin_until_interrupted
+from wimu_ros.nodes.params import run_nodes
 
 
 def main(args=None) -> int:
@@ -25,30 +22,7 @@ def main(args=None) -> int:
     from wimu_ros.nodes.joint_angles import JointAnglesNode
     from wimu_ros.nodes.orientation import OrientationNode
 
-    init_rclpy(args)
-    nodes = []
-    executor = make_executor()
-    try:
-        for cls in (DriverNode, OrientationNode, JointAnglesNode):
-            nodes.append(cls())
-            executor.add_node(nodes[-1])
-        spin_until_interrupted(executor)
-    except ParameterValueError as exc:
-        print(f'[FATAL] {exc}', file=sys.stderr, flush=True)
-        return 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        for node in reversed(nodes):
-            close = getattr(node, 'close', None)
-            if close:
-                close()
-        executor.shutdown()
-        for node in nodes:
-            node.destroy_node()
-        if rclpy.ok():
-            rclpy.shutdown()
-    return 0
+    return run_nodes([DriverNode, OrientationNode, JointAnglesNode], args)
 
 
 if __name__ == '__main__':

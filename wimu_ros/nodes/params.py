@@ -136,49 +136,51 @@ def make_executor():
     return SingleThreadedExecutor()
 
 
-def spin_until_interrupted(node_or_executor) -> None:
-    """Spin in short waits until SIGINT/SIGTERM (or rclpy shutdown).
-
-    Takes an executor (anything with spin_once) or a node, which then gets
-    ``make_executor()``.
-    """
+def spin_until_interrupted(executor) -> None:
+    """Spin in short waits until SIGINT/SIGTERM (or rclpy shutdown)."""
     import rclpy
 
-    executor = node_or_executor
-    if not hasattr(executor, 'spin_once'):
-        executor = make_executor()
-        executor.add_node(node_or_executor)
-    try:
-        while rclpy.ok() and not (STOP is not None and STOP.is_set()):
-            executor.spin_once(timeout_sec=0.2)
-    finally:
-        if executor is not node_or_executor:
-            executor.shutdown()
+    while rclpy.ok() and not (STOP is not None and STOP.is_set()):
+        executor.spin_once(timeout_sec=0.2)
 
 
-def run_node(factory: Callable[[], Any], args=None) -> int:
-    """Init rclpy, build the node, spin until Ctrl-C or SIGTERM; refuse bad parameters cleanly."""
+def run_nodes(factories: Sequence[Callable[[], Any]], args=None) -> int:
+    """Init rclpy, build the nodes, spin them on one executor until Ctrl-C or SIGTERM.
+
+    A bad parameter is refused with one line and exit status 2. At the end each node's
+    ``close()`` (links, bags, summary log) runs while the context is still valid.
+    """
     import sys
 
     import rclpy
     from rclpy.executors import ExternalShutdownException
 
     init_rclpy(args)
-    node = None
+    nodes = []
+    executor = make_executor()
     try:
-        node = factory()
-        spin_until_interrupted(node)
+        for factory in factories:
+            nodes.append(factory())
+            executor.add_node(nodes[-1])
+        spin_until_interrupted(executor)
     except ParameterValueError as exc:
         print(f'[FATAL] {exc}', file=sys.stderr, flush=True)
         return 2
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        if node is not None:
+        for node in reversed(nodes):
             close = getattr(node, 'close', None)
             if close:
                 close()
+        executor.shutdown()
+        for node in nodes:
             node.destroy_node()
         if rclpy.ok():
             rclpy.shutdown()
     return 0
+
+
+def run_node(factory: Callable[[], Any], args=None) -> int:
+    """``run_nodes`` for one node: what each executable's main() calls."""
+    return run_nodes([factory], args)
