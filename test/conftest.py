@@ -9,6 +9,7 @@ from __future__ import annotations
 import itertools
 import os
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -54,3 +55,15 @@ def broad_dir() -> Path:
     if not BROAD.is_dir() or not any(BROAD.glob('*.hdf5')):
         pytest.skip(f'BROAD data not found at {BROAD}')
     return BROAD
+
+
+def wait_for(cond, timeout: float = 15.0, spin=None) -> bool:
+    """Poll ``cond`` (calling ``spin`` first, e.g. an rclpy spin) until true or ``timeout`` s."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if spin:
+            spin()
+        if cond():
+            return True
+        time.sleep(0.01)
+    return cond()

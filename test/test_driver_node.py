@@ -11,6 +11,7 @@ import time
 import numpy as np
 import pytest
 
+from conftest import wait_for
 from wimu_ros.core import simulate
 from wimu_ros.links.pty_sim import PtySimulator
 
@@ -25,15 +26,6 @@ def start_driver(env, log_path, **params):
     return subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
 
 
-def wait_for(predicate, timeout, spin=None):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if spin:
-            spin()
-        if predicate():
-            return True
-        time.sleep(0.02)
-    return False
 
 
 def stop(proc) -> int:

@@ -4,11 +4,11 @@ from __future__ import annotations
 import os
 import socket
 import threading
-import time
 import tty
 
 import pytest
 
+from conftest import wait_for
 from wimu_ros.core.driver_core import DriverCore
 from wimu_ros.core.framing import SF_HANDSHAKE, encode_am, frame_am, sf_encode
 from wimu_ros.core.layout import PacketDecoder
@@ -20,13 +20,6 @@ WIMU = PacketDecoder.from_config()
 FAST = {'backoff_initial': 0.02, 'backoff_max': 0.1}
 
 
-def wait_for(cond, timeout: float = 10.0) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.01)
-    return cond()
 
 
 def frame(node: int, n: int) -> bytes:

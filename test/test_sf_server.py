@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 
+from conftest import wait_for
 from wimu_ros.core.driver_core import DriverCore
 from wimu_ros.core.framing import Deframer, SF_HANDSHAKE, encode_am, frame_am, parse_am, sf_encode
 from wimu_ros.core.layout import PacketDecoder
@@ -25,13 +26,6 @@ WIMU = PacketDecoder.from_config()
 FAST = {'backoff_initial': 0.02, 'backoff_max': 0.1}
 
 
-def wait_for(cond, timeout: float = 15.0) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.01)
-    return cond()
 
 
 def frame(node: int, n: int) -> bytes:
