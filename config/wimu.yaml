@@ -61,3 +61,20 @@ wimu_joint_angles:
     # 0: update on every packet with the other sensor's latest sample (the paper);
     # > 0: only when the two samples are at most this many seconds apart
     max_skew: 0.0
+    # mounting alignment (exact and isb definitions): each sensor's rotation off its
+    # segment, from a posture held still. File read at start if it exists, written by
+    # every capture; empty = none
+    mounting_file: ""
+    # joint angles (deg, exact definition) of that posture; all 0: arm hanging at the
+    # side, elbow straight
+    reference_posture_deg: [0.0, 0.0, 0.0, 0.0, 0.0]
+    # direction the subject faces then (deg CCW from magnetic north), or estimate it
+    reference_heading_deg: 0.0
+    reference_estimate_heading: false
+    # capture over [t0, t1] s after the first output (held at the session start);
+    # [0.0, 0.0] = only on request: ros2 service call /wimu_joint_angles/capture_reference
+    # std_srvs/srv/Trigger (uses the last reference_duration s)
+    reference_window: [0.0, 0.0]
+    reference_duration: 1.0
+    # refuse a capture when a sensor moved more than this (RMS, deg)
+    reference_max_motion_deg: 3.0

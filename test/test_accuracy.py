@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 
 from wimu_ros.core import simulate
-from wimu_ros.core.pipeline import ReferencePosture, evaluate_session, run_core_pipeline
+from wimu_ros.core.mounting import Alignment, Posture, PostureWindow
+from wimu_ros.core.pipeline import evaluate_session, run_core_pipeline
 
 _SPEC = importlib.util.spec_from_file_location('accuracy_bench', Path(__file__).resolve().parent.parent
                                                / 'benchmarks' / 'accuracy.py')
@@ -168,7 +169,8 @@ def test_posture_window_lies_in_the_unscored_start_rest():
     still = (s.t >= bench.POSTURE_WINDOW[0]) & (s.t < bench.POSTURE_WINDOW[1])
     np.testing.assert_array_equal(s.angles[still], np.broadcast_to(s.angles[0], s.angles[still].shape))
     with pytest.raises(ValueError, match='paper'):
-        run_core_pipeline(s, 'paper', reference=ReferencePosture(*bench.POSTURE_WINDOW, tuple(s.angles[0])))
+        run_core_pipeline(s, 'paper', alignment=Alignment(
+            window=PostureWindow(Posture(tuple(s.angles[0])), *bench.POSTURE_WINDOW)))
 
 
 def test_benchmark_tables_and_targets_from_a_quick_run():
@@ -187,4 +189,7 @@ def test_benchmark_tables_and_targets_from_a_quick_run():
     fast = bench.run_experiment(EXP['fast_100hz'], quick=True, protocols=('pronation',))
     assert list(fast['table']) == list(bench.FAST_METHODS)
     assert fast['warmup_s'] == REST and fast['max_skew_s'] == HALF_100
-    assert [t['method'] for t in bench.check_targets({'fast_100hz': fast})] == ['fused', 'fused_posture']
+    fast_targets = bench.check_targets({'fast_100hz': fast})
+    assert [(t['method'], t['binding']) for t in fast_targets] == [('fused_posture', True), ('fused', False)]
+    posture_run = next(r for r in fast['runs'] if r['method'] == 'fused_posture')
+    assert fast_targets[0]['worst_deg'] == max(posture_run['rmse_deg']) < 1.5

@@ -1,6 +1,7 @@
 """Simulated bags, `wimu process`, `wimu plot`, and play -> live nodes -> record."""
 from __future__ import annotations
 
+import re
 import signal
 import subprocess
 import sys
@@ -9,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 from rosbags.rosbag1 import Writer as Writer1
 from rosbags.typesys import Stores, get_typestore
 
@@ -17,8 +19,11 @@ from wimu_ros.bag.processor import ProcessOptions, process
 from wimu_ros.bag.reader import BagReader
 from wimu_ros.bag.simulated import write_session
 from wimu_ros.core import arm
+from wimu_ros.core.mounting import Alignment, Posture, PostureWindow
+from wimu_ros.core.mounting import load as load_mounting
 from wimu_ros.core.orientation import make_method
 from wimu_ros.core.pairing import DtRule
+from wimu_ros.core.pipeline import run_core_pipeline
 from wimu_ros.core.simulate import simulate_session
 
 BAGS = Path(__file__).resolve().parent.parent / 'bags'
@@ -188,12 +193,19 @@ def test_play_nodes_record_loses_nothing_and_matches_process(tmp_path, ros_env):
     rec_path = tmp_path / 'live.bag'
     # max_skew: join the two sensors' samples of the same stamp only (the simulated sensors
     # sample together), so each stamp gives one joint state, whatever order DDS delivers in
+    # a second joint_angles node captures the mounting over the first second (the slow free
+    # motion moves, hence the motion limit) and publishes aligned angles on its own topic
+    live_mounting = tmp_path / 'live_mounting.yaml'
+    aligned = ['max_skew:=0.001', 'reference_window:=[0.0,1.0]', 'reference_max_motion_deg:=45.0',
+               f'mounting_file:={live_mounting}']
     nodes = [start(['wimu_ros.nodes.orientation']),
-             start(['wimu_ros.nodes.joint_angles', '--ros-args', '-p', 'max_skew:=0.001'])]
+             start(['wimu_ros.nodes.joint_angles', '--ros-args', '-p', 'max_skew:=0.001']),
+             start(['wimu_ros.nodes.joint_angles', '--ros-args', '-r', '__node:=wimu_joint_angles_aligned',
+                    '-r', '/arm/joint_states:=/arm/aligned/joint_states', *sum((['-p', a] for a in aligned), [])])]
     rec = start(['wimu_ros.cli', 'record', str(rec_path)])
     try:
         # the recorder subscribes to the nodes' outputs before anything is played
-        wanted = {'/arm/joint_states', '/wimu/upper_arm/rpy', '/wimu/forearm/rpy',
+        wanted = {'/arm/joint_states', '/arm/aligned/joint_states', '/wimu/upper_arm/rpy', '/wimu/forearm/rpy',
                   '/wimu/upper_arm/imu/data', '/wimu/forearm/imu/data'}
         while wanted:
             line = rec.stderr.readline()
@@ -243,3 +255,70 @@ def test_play_nodes_record_loses_nothing_and_matches_process(tmp_path, ros_env):
     # and the joint angles equal the offline result to 1e-9 rad at every stamp
     for t in stamps:
         np.testing.assert_allclose(live[t], est[t], atol=1e-9, rtol=0)
+    # the aligned node equals `wimu process` with the same window, file included
+    offline_mounting = tmp_path / 'offline_mounting.yaml'
+    process(FREE, tmp_path / 'aligned.bag', ProcessOptions(max_skew=0.001, reference_window=(0.0, 1.0),
+                                                           reference_max_motion_deg=45.0,
+                                                           save_mounting=str(offline_mounting)))
+    live_aligned = joint_series(rec_path, '/arm/aligned/joint_states')
+    est_aligned = joint_series(tmp_path / 'aligned.bag', '/arm/joint_states')
+    assert sorted(live_aligned) == stamps
+    for t in stamps:
+        np.testing.assert_allclose(live_aligned[t], est_aligned[t], atol=1e-9, rtol=0)
+    assert not np.allclose(live_aligned[stamps[-1]], live[stamps[-1]], atol=1e-3)
+    a, b = load_mounting(live_mounting), load_mounting(offline_mounting)
+    assert a.samples == b.samples == 20
+    np.testing.assert_allclose(a.upper, b.upper, atol=1e-9)
+    np.testing.assert_allclose(a.forearm, b.forearm, atol=1e-9)
+
+
+def test_process_mounting_alignment_matches_the_core_and_its_file(tmp_path):
+    """--reference-window in `wimu process` is core.pipeline's alignment; the file it
+    saves, applied with --mounting, aligns from the first sample on."""
+    s = simulate_session('elevation', duration=6.0, rate_hz=100.0, gyro=True, seed=5, speed='fast')
+    bag = tmp_path / 'fast.bag'
+    write_session(bag, s)
+    posture_deg = tuple(np.degrees(s.angles[0]))
+    common = dict(method='fused', fused_preset='shimmer', rate_hz=100.0, max_skew=0.005, chunk=150)
+    saved = tmp_path / 'mounting.yaml'
+    report = process(bag, tmp_path / 'win.bag', ProcessOptions(
+        **common, reference_window=(1.0, 3.0), reference_posture_deg=posture_deg, save_mounting=str(saved)))
+    assert any(re.match(r'mounting upper_arm (0.9|1.0)\d deg, forearm (0.9|1.0)\d deg off \(from 200 samples', n)
+               for n in report.notes), report.notes
+    win = joint_series(tmp_path / 'win.bag', '/arm/joint_states')
+    core = run_core_pipeline(s, 'fused', method_params={'preset': 'shimmer'}, max_skew=0.005,
+                             alignment=Alignment(window=PostureWindow(Posture(tuple(s.angles[0])), 1.0, 3.0)))
+    stamps = sorted(win)
+    assert len(stamps) == len(core.t) == 600
+    # not to 1e-9: the bag's stamps are seconds since the epoch, the core's since 0, and
+    # dt from the former is rounded to about 2e-7 s, which the gyro integration carries
+    np.testing.assert_allclose(np.array([win[t] for t in stamps]), core.angles, atol=2e-5, rtol=0)
+    # the saved file's mountings are the simulated sensors' 1 deg misalignments
+    m = load_mounting(saved)
+    for sim, M in zip(s.sensors, (m.upper, m.forearm)):
+        assert np.degrees(Rotation.from_matrix(M.T @ sim.misalignment).magnitude()) < 0.2
+    # applied from a file: the same angles once the window is over, aligned before it too
+    process(bag, tmp_path / 'file.bag', ProcessOptions(**common, mounting_file=str(saved)))
+    plain_path = tmp_path / 'plain.bag'
+    process(bag, plain_path, ProcessOptions(**common))
+    fil, plain = joint_series(tmp_path / 'file.bag', '/arm/joint_states'), joint_series(plain_path, '/arm/joint_states')
+    end = stamps[0] + 3_000_000_000
+    for t in stamps:
+        np.testing.assert_allclose(fil[t], win[t] if t >= end else fil[t], atol=1e-12)
+        if t < end:
+            np.testing.assert_allclose(win[t], plain[t], atol=1e-12)
+    ref = joint_series(bag, '/reference/joint_states')
+    rmse = lambda series: np.degrees(np.sqrt(np.mean([(series[t] - ref[t]) ** 2 for t in stamps if t >= end],  # noqa: E731
+                                                     axis=0)))
+    assert rmse(fil).max() < 0.3 < rmse(plain).max()
+
+
+def test_process_alignment_errors_name_the_problem(tmp_path):
+    with pytest.raises(ValueError, match=r"reference window \[0, 2\) s: sensor '\w+' moved"):
+        process(FREE, tmp_path / 'a.bag', ProcessOptions(reference_window=(0.0, 2.0)))
+    with pytest.raises(ValueError, match=r'reference window \[20.0, 30.0\] s: the joint outputs end before'):
+        process(FREE, tmp_path / 'b.bag', ProcessOptions(reference_window=(20.0, 30.0)))
+    with pytest.raises(ValueError, match='needs the exact or isb definition, not paper'):
+        process(FREE, tmp_path / 'c.bag', ProcessOptions(method='paper', reference_window=(0.0, 1.0)))
+    with pytest.raises(ValueError, match='absent.yaml: cannot read'):
+        process(FREE, tmp_path / 'd.bag', ProcessOptions(mounting_file=str(tmp_path / 'absent.yaml')))

@@ -43,3 +43,31 @@ def test_simulate_process_evaluate_plot(tmp_path):
     assert len(list((tmp_path / 'figs').glob('*.png'))) == 6
     wimu('plot', 'out.bag', '--out', 'plots', cwd=tmp_path)
     assert len(list((tmp_path / 'plots').glob('*.png'))) >= 5
+
+
+def test_fast_session_with_mounting_alignment(tmp_path):
+    """The fast sweep with gyro at 100 Hz, processed with `fused` and a mounting captured
+    over the start rest, then reused from its file: under 1.5 deg per DoF."""
+    import numpy as np
+
+    from wimu_ros.core.simulate import ArmTrajectory
+
+    start = [f'{a:.6f}' for a in np.degrees(ArmTrajectory('direction', 'fast').angles(0.0))]
+    wimu('simulate', 'fast.bag', '--protocol', 'direction', '--speed', 'fast', '--rate', '100', '--gyro',
+         '--duration', '10', cwd=tmp_path)
+    common = ['--method', 'fused', '--fused-preset', 'shimmer', '--rate', '100', '--max-skew', '0.005']
+    out = wimu('process', 'fast.bag', 'aligned.bag', *common, '--reference-window', '1', '3',
+               '--reference-posture', *start, '--save-mounting', 'mounting.yaml', cwd=tmp_path)
+    assert 'wimu process: mounting upper_arm ' in out and 'mounting saved to mounting.yaml' in out, out
+    wimu('process', 'fast.bag', 'again.bag', *common, '--mounting', 'mounting.yaml', cwd=tmp_path)
+    for bag in ('aligned.bag', 'again.bag'):
+        wimu('evaluate', bag, '--json', f'{bag}.json', cwd=tmp_path)
+        report = json.loads((tmp_path / f'{bag}.json').read_text())
+        rmse = [d['rmse_deg'] for d in report['dofs']]
+        assert len(rmse) == 5 and max(rmse) < 1.5, (bag, rmse)
+    bad = subprocess.run([sys.executable, '-m', 'wimu_ros.cli', 'process', 'fast.bag', 'paper.bag',
+                          '--method', 'paper', '--reference-window', '1', '3'], cwd=tmp_path,
+                         capture_output=True, text=True, timeout=300, env=ENV)
+    assert bad.returncode == 1
+    assert bad.stderr.strip() == 'wimu process: mounting alignment needs the exact or isb definition, not paper'
+    assert not (tmp_path / 'paper.bag').exists()

@@ -15,17 +15,20 @@ import pytest
 
 from wimu_ros.commands.demo import Pipeline
 from wimu_ros.core import evaluate
+from wimu_ros.core.simulate import ArmTrajectory
 
 TIME_SCALE = 2.0
 SESSION_S = 140.0      # the `cycle` protocol: five slow sweeps in turn
 
 
-def run_pipeline(tmp_path, method, env):
+def run_pipeline(tmp_path, method, env, **pipeline_kw):
     import rclpy
     from sensor_msgs.msg import JointState
 
-    pipe = Pipeline(env, tmp_path, method=method, protocol='cycle', rate=20.0,
-                    duration=SESSION_S, time_scale=TIME_SCALE)
+    kw = dict(method=method, protocol='cycle', rate=20.0, duration=SESSION_S, time_scale=TIME_SCALE)
+    pipe = Pipeline(env, tmp_path, **{**kw, **pipeline_kw})
+    session_s = kw.get('duration') if 'duration' not in pipeline_kw else pipeline_kw['duration']
+    scale = pipeline_kw.get('time_scale', TIME_SCALE)
     from sensor_msgs.msg import Imu
 
     est, ref, raw = [], [], []
@@ -37,7 +40,7 @@ def run_pipeline(tmp_path, method, env):
         node.create_subscription(Imu, f'/wimu/{sensor}/imu/data_raw', raw.append, 5000)
     try:
         pipe.start()
-        deadline = time.monotonic() + SESSION_S / TIME_SCALE + 60
+        deadline = time.monotonic() + session_s / scale + 60
         sim = pipe.procs['simulator']
         while time.monotonic() < deadline:
             rclpy.spin_once(node, timeout_sec=0.05)
@@ -108,3 +111,42 @@ def test_five_protocols_live_over_dds(tmp_path, ros_env, method):
         # the elbow angles built from roll and yaw are tens of degrees off
         assert rmse['right_shoulder_elevation'] < 5.0
         assert rmse['right_forearm_rotation'] > 10.0
+
+
+def test_fused_fast_100hz_live_with_start_posture_alignment(tmp_path, ros_env):
+    """The fast elevation sweep (360 deg/s peaks) at 100 Hz, real time, gyro packets:
+    fused with the shimmer preset, the joint node capturing each sensor's mounting
+    over 2-4 s after its first output and writing it to its file. The simulated arm
+    rests 8 s before it moves: the driver opens the pty and DDS connects the nodes
+    about a second after the simulator starts, as a lab starts the software first
+    and then asks the subject to hold the posture."""
+    rest, duration = 8.0, 15.0
+    start_deg = [float(a) for a in np.degrees(ArmTrajectory('elevation', 'fast').angles(0.0))]
+    mfile = tmp_path / 'mounting.yaml'
+    est, ref, raw, pipe = run_pipeline(
+        tmp_path, 'fused', ros_env, protocol='elevation', speed='fast', rate=100.0, duration=duration,
+        time_scale=1.0, extra_params={
+            'simulator': {'start_rest': rest},
+            'orientation': {'fused_preset': 'shimmer'},
+            'joint_angles': {'max_skew': 0.005, 'reference_window': [2.0, 4.0],
+                             'reference_posture_deg': start_deg, 'mounting_file': str(mfile)}})
+    log = pipe.log('joint_angles')
+    captured = re.search(r'mounting upper_arm (\d+\.\d+) deg, forearm (\d+\.\d+) deg off \(from (\d+) samples, '
+                         r'motion (\d+\.\d+) / (\d+\.\d+) deg', log)
+    assert captured, log[-2000:]
+    off_u, off_f, samples, motion_u, motion_f = (float(v) for v in captured.groups())
+    # the simulated sensors are mounted 1 deg off; 2 s at 100 Hz (a few lost to a busy machine)
+    assert 0.8 < off_u < 1.2 and 0.8 < off_f < 1.2 and samples >= 190 and max(motion_u, motion_f) < 0.3, log
+    assert f'saved to {mfile}' in log and mfile.is_file()
+    names, est_s = series(est)
+    _, ref_s = series(ref)
+    t_aligned = est_s[names[0]][0][0] + 4.0
+    late = {n: (t[t >= t_aligned], v[t >= t_aligned]) for n, (t, v) in est_s.items()}
+    ev = evaluate.evaluate_joints(late, ref_s, max_gap=0.5)
+    print(f'\nfused + start-posture alignment, fast elevation sweep at 100 Hz (live, DDS):\n{table(ev)}')
+    # one joint state per sample from the window's end to the end of the session
+    t_end = ref_s[names[0]][0][-1]
+    assert all(d.stats.count >= 0.95 * 100 * (t_end - t_aligned) > 500 for d in ev.dofs), \
+        ([d.stats.count for d in ev.dofs], t_end - t_aligned)
+    for d in ev.dofs:
+        assert math.degrees(d.stats.rmse) < 1.5, (d.name, math.degrees(d.stats.rmse))

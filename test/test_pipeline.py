@@ -10,9 +10,9 @@ from scipy.spatial.transform import Rotation
 from wimu_ros.core import arm
 from wimu_ros.core.orientation import make_method
 from wimu_ros.core.pairing import DtRule
-from wimu_ros.core.pipeline import (JointSeries, PipelineError, ReferencePosture, evaluate_session, header_stamp,
-                                    mounting_rotation, orient_sensor, run_core_pipeline, session_accel_range,
-                                    session_readings)
+from wimu_ros.core.mounting import Alignment, Posture, PostureWindow
+from wimu_ros.core.pipeline import (JointSeries, PipelineError, evaluate_session, header_stamp, orient_sensor,
+                                    run_core_pipeline, session_accel_range, session_readings)
 from wimu_ros.core.simulate import START_REST, simulate_session
 
 
@@ -135,34 +135,40 @@ def test_bad_input_names_the_sensor_or_parameter(gyro_session):
         run_core_pipeline(readings, 'paper', rate_hz=20.0, shoulder_sensor='forearm')
 
 
-def test_reference_posture_recovers_each_sensors_mounting_rotation():
-    """Sensors at rest in a known posture: the estimated mounting rotation is the
+def start_alignment(session, t0: float = 1.0, t1: float = START_REST['fast']) -> Alignment:
+    return Alignment(window=PostureWindow(Posture(tuple(session.angles[0])), t0, t1))
+
+
+def test_reference_window_recovers_each_sensors_mounting_rotation():
+    """Sensors at rest in a known posture: the captured mounting rotation is the
     simulated misalignment M (readings = M @ segment-frame values, so R_segment =
-    R_sensor @ M), and removing it scores near zero."""
-    s = simulate_session('pronation', duration=START_REST['fast'], rate_hz=100.0, gyro=True, seed=4, speed='fast')
-    readings = session_readings(s)
-    ref = ReferencePosture(1.0, START_REST['fast'], tuple(s.angles[0]))
-    for sim, R_seg in zip(s.sensors, ref.segment_rotations()):
-        idx = np.array([k for k, r in enumerate(readings) if r.sensor == sim.name])
-        track = orient_sensor([readings[k] for k in idx], idx, 'fused', 100.0, method_params={'preset': 'shimmer'})
-        M = mounting_rotation(track, R_seg, ref.t0, ref.t1, sim.name)
+    R_sensor @ M); outputs before the window's end are left as they were, later
+    ones are aligned and score near zero."""
+    s = simulate_session('pronation', duration=START_REST['fast'] + 2.0, rate_hz=100.0, gyro=True, seed=4,
+                         speed='fast')
+    kw = dict(method_params={'preset': 'shimmer'}, max_skew=0.005)
+    align = start_alignment(s)
+    aligned = run_core_pipeline(s, 'fused', alignment=align, **kw)
+    plain = run_core_pipeline(s, 'fused', **kw)
+    for sim, M in zip(s.sensors, (align.mounting.upper, align.mounting.forearm)):
         off = Rotation.from_matrix(M.T @ sim.misalignment).magnitude()
         assert np.degrees(off) < 0.2, (sim.name, np.degrees(off))  # M itself is 1 deg
         assert np.degrees(Rotation.from_matrix(sim.misalignment).magnitude()) == pytest.approx(1.0)
-    plain = run_core_pipeline(s, 'fused', method_params={'preset': 'shimmer'}, max_skew=0.005)
-    aligned = run_core_pipeline(s, 'fused', method_params={'preset': 'shimmer'}, max_skew=0.005, reference=ref)
+    assert align.mounting.samples == 200  # stamps 1.00 .. 2.99 s, one output each
     np.testing.assert_array_equal(aligned.t, plain.t)
-    err = [np.degrees(d.stats.rmse) for d in evaluate_session(aligned, s, skip=1.0).dofs]
-    assert max(err) < 0.15 < max(np.degrees(d.stats.rmse) for d in evaluate_session(plain, s, skip=1.0).dofs)
+    before = aligned.t < START_REST['fast'] - 1e-6
+    np.testing.assert_array_equal(aligned.angles[before], plain.angles[before])
+    assert not np.allclose(aligned.angles[~before], plain.angles[~before], atol=1e-4)
+    skip = START_REST['fast']
+    err = [np.degrees(d.stats.rmse) for d in evaluate_session(aligned, s, skip=skip).dofs]
+    assert max(err) < 0.2 < max(np.degrees(d.stats.rmse) for d in evaluate_session(plain, s, skip=skip).dofs)
 
 
-def test_reference_posture_errors_name_the_problem(gyro_session):
-    good = ReferencePosture(0.0, 1.0, tuple(gyro_session.angles[0]))
+def test_alignment_errors_name_the_problem(gyro_session):
     with pytest.raises(PipelineError, match='exact or isb definition, not paper'):
-        run_core_pipeline(gyro_session, 'paper', reference=good)
-    with pytest.raises(PipelineError, match=r"sensor 'upper_arm': no valid orientation .* \[50.0, 60.0\) s"):
-        run_core_pipeline(gyro_session, 'fused', reference=ReferencePosture(50.0, 60.0, good.angles))
-    with pytest.raises(PipelineError, match='5 finite numbers'):
-        run_core_pipeline(gyro_session, 'fused', reference=ReferencePosture(0.0, 1.0, (0.0, np.nan, 0, 0, 0)))
+        run_core_pipeline(gyro_session, 'paper', alignment=start_alignment(gyro_session, 0.0, 1.0))
+    # the free motion does not hold still: the capture is refused, naming sensor and window
+    with pytest.raises(PipelineError, match=r"reference window \[0, 2\) s: sensor 'forearm' moved \d+\.\d deg \(RMS\)"):
+        run_core_pipeline(gyro_session, 'fused', alignment=start_alignment(gyro_session, 0.0, 2.0))
     with pytest.raises(ValueError, match="unknown parameter 'rest'"):
         run_core_pipeline(gyro_session, 'fused', method_params={'rest': 1.0})

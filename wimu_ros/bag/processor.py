@@ -37,6 +37,7 @@ from wimu_ros.bag import writer as wr
 from wimu_ros.bag.typestore import WIMU_PACKET, typestore
 from wimu_ros.core import arm
 from wimu_ros.core import calibration as cal_mod
+from wimu_ros.core import mounting as core_mounting
 from wimu_ros.core import orientation as core_orientation
 from wimu_ros.core.driver_core import DriverCore
 from wimu_ros.core.framing import encode_am
@@ -72,6 +73,16 @@ class ProcessOptions:
     calibration: str | None = None
     """Calibration file or directory for decoded packets (implies from_raw)."""
     sensors: dict[int, str] = field(default_factory=lambda: {1: 'upper_arm', 2: 'forearm'})
+    mounting_file: str | None = None
+    """Mounting alignment file to apply (the joint_angles node's mounting_file)."""
+    reference_window: tuple[float, float] | None = None
+    """Capture the mounting over [t0, t1) s after the first joint output (reference_window)."""
+    reference_posture_deg: Sequence[float] = (0.0, 0.0, 0.0, 0.0, 0.0)
+    reference_heading_deg: float | None = 0.0
+    """None: estimate the heading from the sensors (reference_estimate_heading)."""
+    reference_max_motion_deg: float = core_mounting.MAX_MOTION_DEG
+    save_mounting: str | None = None
+    """Write the captured mounting here."""
     chunk: int = 2000
     storage: str = 'sqlite3'
 
@@ -81,6 +92,23 @@ class ProcessOptions:
         if self.definition == 'auto':
             return 'paper' if self.method == 'paper' else 'exact'
         return self.definition
+
+    def alignment(self) -> core_mounting.Alignment | None:
+        """The joint angles' mounting alignment from these options (None: none asked)."""
+        if not self.mounting_file and self.reference_window is None:
+            if self.save_mounting:
+                raise ValueError('save_mounting needs a reference window to capture the mounting from')
+            return None
+        if self.resolved_definition() == 'paper':
+            raise ValueError('mounting alignment needs the exact or isb definition, not paper')
+        names = (self.shoulder_sensor, self.elbow_sensor)
+        mounting = core_mounting.load(self.mounting_file, names) if self.mounting_file else None
+        window = None
+        if self.reference_window is not None:
+            posture = core_mounting.Posture.from_degrees(self.reference_posture_deg, self.reference_heading_deg)
+            window = core_mounting.PostureWindow(posture, *(float(v) for v in self.reference_window),
+                                                 self.reference_max_motion_deg, names)
+        return core_mounting.Alignment(mounting, window)
 
 
 @dataclass
@@ -150,8 +178,10 @@ class JointMerger:
     """Merges two sensors' orientation streams into joint angles in stamp order."""
 
     def __init__(self, definition: str, names: list[str], max_queue: int, max_skew: float = 0.0,
-                 side: str = 'right') -> None:
+                 side: str = 'right', alignment: core_mounting.Alignment | None = None) -> None:
         self.definition = definition
+        self.alignment = alignment
+        self.captured: list[core_mounting.Mounting] = []
         self.side = side
         self.names = names
         self.max_queue = max_queue
@@ -201,6 +231,12 @@ class JointMerger:
         if not stamps:
             return []
         U, F = np.asarray(ups), np.asarray(fos)
+        if self.alignment is not None:
+            U, F, event = self.alignment.apply(np.asarray(stamps, dtype=np.int64) * 1e-9, U, F)
+            if isinstance(event, core_mounting.MountingError):
+                raise event
+            if event is not None:
+                self.captured.append(event)
         angles = arm.angles_for(self.definition, U, F, self.side)
         return list(zip(stamps, logs, np.asarray(angles).reshape(-1, 5)))
 
@@ -285,7 +321,7 @@ def process(inp: str | Path, out: str | Path, opts: ProcessOptions | None = None
             report.notes.append(f'no joint angles: need sensors {opts.shoulder_sensor!r} and '
                                 f'{opts.elbow_sensor!r}, have {sorted(by_name)}')
         merger = JointMerger(definition, arm.joint_names(opts.side), 4 * opts.chunk, opts.max_skew,
-                             opts.side)
+                             opts.side, opts.alignment())
         inputs: dict[str, tuple[SensorTrack, str]] = {}
         written = {JOINT_TOPIC} if len(roles) == 2 else set()
         for p, track in tracks.items():
@@ -348,6 +384,14 @@ def process(inp: str | Path, out: str | Path, opts: ProcessOptions | None = None
             progress.update(report.read)
             report.counts = dict(dst.counts)
         report.pairs = {t.name: t.count for t in tracks.values()}
+        for m in merger.captured:
+            report.notes.append(m.describe())
+        if opts.reference_window is not None and len(roles) == 2 and not merger.captured:
+            raise ValueError(f'{inp}: reference window {list(opts.reference_window)} s: the joint outputs end '
+                             'before it does, no mounting captured')
+        if opts.save_mounting and merger.captured:
+            core_mounting.save(merger.captured[-1], opts.save_mounting)
+            report.notes.append(f'mounting saved to {opts.save_mounting}')
     progress.finish(summary(report, out))
     return report
 

@@ -63,7 +63,9 @@ class Pipeline:
 
     def __init__(self, env: dict, workdir: Path, method='ecompass', protocol='cycle', speed='slow',
                  rate=20.0, side='right', duration=0.0, seed=1, extra_driver=None, log_dir=None,
-                 time_scale=1.0):
+                 time_scale=1.0, extra_params=None):
+        """``extra_params``: {process name: {parameter: value}} added to (or replacing)
+        the defaults below; ``extra_driver`` is the same for the driver."""
         self.env, self.workdir = env, workdir
         self.port_file = workdir / 'port'
         self.log_dir = Path(log_dir or workdir)
@@ -72,11 +74,14 @@ class Pipeline:
                 protocol=protocol, speed=speed, rate_hz=float(rate), side=side, seed=seed,
                 duration=float(duration), gyro=(method == 'fused'), port_file=str(self.port_file),
                 **({'time_scale': float(time_scale)} if time_scale != 1.0 else {}))),
-            'driver': ('wimu_ros.nodes.driver', dict(
-                source='serial', rate_hz=float(rate), **(extra_driver or {}))),
+            # the simulated fast protocols use the Shimmer2r's 6 g range (simulate_session)
+            'driver': ('wimu_ros.nodes.driver', dict(source='serial', rate_hz=float(rate),
+                                                     accel_range='6g' if speed == 'fast' else '1.5g')),
             'orientation': ('wimu_ros.nodes.orientation', dict(method=method, rate_hz=float(rate))),
             'joint_angles': ('wimu_ros.nodes.joint_angles', dict(method=method, side=side)),
         }
+        for name, extra in {'driver': extra_driver or {}, **(extra_params or {})}.items():
+            self.specs[name][1].update(extra)
         self.procs: dict[str, subprocess.Popen] = {}
 
     def _start(self, name: str, extra: dict | None = None) -> None:

@@ -39,6 +39,21 @@ def register(subparsers: argparse._SubParsersAction, name: str, help_text: str
     p.add_argument('--from-raw', action='store_true',
                    help='decode /wimu/raw packets instead of reading the sensor topics')
     p.add_argument('--storage', choices=('sqlite3', 'mcap'), default='sqlite3')
+    g = p.add_argument_group('mounting alignment (as the joint_angles node; exact and isb definitions)')
+    g.add_argument('--mounting', default=None, metavar='FILE',
+                   help='apply this mounting file (written by the node or by --save-mounting)')
+    g.add_argument('--reference-window', type=float, nargs=2, default=None, metavar=('T0', 'T1'),
+                   help='capture the mounting from the posture held T0..T1 s after the first joint output')
+    g.add_argument('--reference-posture', type=float, nargs=5, default=[0.0] * 5, metavar='DEG',
+                   help='joint angles of that posture, exact definition (default 0 0 0 0 0: arm hanging '
+                        'at the side, elbow straight)')
+    g.add_argument('--reference-heading', type=float, default=0.0, metavar='DEG',
+                   help='direction the subject faces then, CCW from magnetic north (default 0)')
+    g.add_argument('--estimate-heading', action='store_true',
+                   help='estimate that heading from the sensors instead')
+    g.add_argument('--max-motion', type=float, default=3.0, metavar='DEG',
+                   help='refuse the capture when a sensor moved more than this (RMS; default 3)')
+    g.add_argument('--save-mounting', default=None, metavar='FILE', help='write the captured mounting here')
     p.set_defaults(func=run)
     return p
 
@@ -53,7 +68,12 @@ def run(args: argparse.Namespace) -> int:
                           definition=args.definition, side=args.side,
                           shoulder_sensor=args.shoulder_sensor, elbow_sensor=args.elbow_sensor,
                           prefixes=args.prefix, from_raw=True if args.from_raw else None,
-                          calibration=args.calibration, storage=args.storage)
+                          calibration=args.calibration, storage=args.storage,
+                          mounting_file=args.mounting,
+                          reference_window=tuple(args.reference_window) if args.reference_window else None,
+                          reference_posture_deg=tuple(args.reference_posture),
+                          reference_heading_deg=None if args.estimate_heading else args.reference_heading,
+                          reference_max_motion_deg=args.max_motion, save_mounting=args.save_mounting)
     try:
         report = process(args.inp, args.out, opts)
     except (FileNotFoundError, FileExistsError, ValueError, CalibrationError) as exc:

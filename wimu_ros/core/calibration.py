@@ -22,8 +22,6 @@ from __future__ import annotations
 
 import datetime as _dt
 import math
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional
@@ -31,7 +29,7 @@ from typing import Any, Optional
 import numpy as np
 import yaml
 
-from wimu_ros.core import shimmer
+from wimu_ros.core import shimmer, yamlfile
 from wimu_ros.core.frames import G0
 
 FORMAT = 'wimu_ros/calibration'
@@ -590,44 +588,12 @@ def from_dict(data: Any, source: str = '<memory>') -> Calibration:
 
 def load(path) -> Calibration:
     """Read and validate one calibration file (YAML)."""
-    path = str(path)
-    try:
-        with open(path, encoding='utf-8') as fh:
-            data = yaml.safe_load(fh)
-    except OSError as exc:
-        raise CalibrationError(f'{path}: cannot read: {exc.strerror}') from None
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, 'problem_mark', None)
-        where = f' at line {mark.line + 1}, column {mark.column + 1}' if mark else ''
-        raise CalibrationError(f'{path}: not valid YAML{where}: {getattr(exc, "problem", exc)}') from None
-    return from_dict(data, path)
+    return from_dict(yamlfile.read(path, CalibrationError), str(path))
 
 
 def save(cal: Calibration, path) -> Path:
-    """Write atomically: a temp file in the same folder, fsync, then os.replace."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    text = yaml.safe_dump(cal.to_dict(), sort_keys=False, default_flow_style=None)
-    fd, tmp = tempfile.mkstemp(prefix=f'.{path.name}.', suffix='.tmp', dir=path.parent)
-    try:
-        with os.fdopen(fd, 'w', encoding='utf-8') as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    try:
-        dfd = os.open(path.parent, os.O_RDONLY)
-    except OSError:
-        return path
-    try:
-        os.fsync(dfd)
-    finally:
-        os.close(dfd)
-    return path
+    """Write atomically (``yamlfile.write_atomic``)."""
+    return yamlfile.write_atomic(path, yaml.safe_dump(cal.to_dict(), sort_keys=False, default_flow_style=None))
 
 
 def path_for_node(directory, node_id: int) -> Path:

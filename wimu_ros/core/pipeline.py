@@ -18,11 +18,12 @@ rules:
 Orientation and joint angles are computed with the methods' ``batch`` twins,
 which give the same numbers as the nodes' one-at-a-time ``update`` calls.
 
-Option, not in the nodes: ``reference`` (``ReferencePosture``), a static
-posture with known joint angles held at the start, as labs record an N-pose:
-each sensor's constant mounting rotation is estimated from it and removed
-before the joint angles (``mounting_rotation``). It assumes the subject holds
-exactly those angles, facing the given heading.
+Mounting alignment (``alignment``, a ``core.mounting.Alignment``), as the
+joint_angles node's ``mounting_file`` and ``reference_window`` parameters:
+the sensor rotations of every joint output are replaced by segment rotations
+(R_sensor @ M) before the angles; a reference window captures M from a held
+posture over output stamps [t0, t1) s after the first output and applies it
+from the first output at or after t1 on.
 """
 from __future__ import annotations
 
@@ -32,14 +33,15 @@ from typing import Any, Callable, Iterable, Mapping, Optional, Sequence, Union
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from . import arm, frames, shimmer
+from . import arm, shimmer
 from .calibration import shimmer_default
 from .driver_core import DriverCore, Reading
 from .evaluate import Evaluation, evaluate_joints
 from .layout import PacketDecoder
+from .mounting import Alignment, MountingError
 from .orientation import METHODS, make_method
 from .pairing import DtRule
-from .simulate import Session, rotations_from_angles
+from .simulate import Session
 
 DEFINITIONS = ('auto', 'paper', 'exact', 'isb')
 DEFAULT_SENSORS = {1: 'upper_arm', 2: 'forearm'}
@@ -75,43 +77,6 @@ class SensorTrack:
     quat: np.ndarray        # (n, 4) x, y, z, w sensor -> ENU
     rpy: np.ndarray         # (n, 3) paper (pitch, yaw, roll)
     valid: np.ndarray       # (n,) bool
-
-
-@dataclass(frozen=True)
-class ReferencePosture:
-    """Joint angles (5,) rad held still over stamps [t0, t1) s, subject facing
-    ``heading`` (rad CCW from north): the reference pose for mounting alignment."""
-
-    t0: float
-    t1: float
-    angles: tuple[float, ...]
-    heading: float = 0.0
-
-    def segment_rotations(self) -> tuple[np.ndarray, np.ndarray]:
-        """(R_upper, R_forearm) (3, 3) of the posture (``simulate.rotations_from_angles``)."""
-        a = np.asarray(self.angles, dtype=float)
-        if a.shape != (5,) or not np.all(np.isfinite(a)):
-            raise PipelineError(f'reference posture angles must be 5 finite numbers, got {self.angles!r}')
-        return rotations_from_angles(a, self.heading)
-
-
-def mounting_rotation(track: SensorTrack, R_segment: np.ndarray, t0: float, t1: float, name: str) -> np.ndarray:
-    """M (3, 3) with R_segment = R_sensor @ M: the mean over the track's valid
-    samples stamped in [t0, t1) of R_sensor^T R_segment (chordal mean)."""
-    pick = track.valid & (track.stamp >= t0) & (track.stamp < t1)
-    if not np.any(pick):
-        raise PipelineError(f'sensor {name!r}: no valid orientation stamped in the reference posture '
-                            f'window [{t0}, {t1}) s')
-    R_s = Rotation.from_quat(track.quat[pick])
-    return (R_s.inv() * Rotation.from_matrix(R_segment)).mean().as_matrix()
-
-
-def aligned_track(track: SensorTrack, M: np.ndarray) -> SensorTrack:
-    """The track with every rotation R replaced by R @ M (rpy: the exact angles of R @ M)."""
-    R = Rotation.from_quat(track.quat).as_matrix() @ M if len(track.quat) else np.zeros((0, 3, 3))
-    rpy = np.stack(frames.angles_from_rotation(R), axis=-1).reshape(-1, 3)
-    quat = Rotation.from_matrix(R).as_quat().reshape(-1, 4) if len(R) else track.quat
-    return SensorTrack(track.index, track.stamp, quat, rpy, track.valid)
 
 
 def resolve_definition(definition: str, method: str) -> str:
@@ -202,11 +167,12 @@ def _latest(positions: np.ndarray, n: int) -> np.ndarray:
 
 def combine_joints(upper: SensorTrack, forearm: SensorTrack, definition: str, n_stream: int,
                    upper_name: str, forearm_name: str, side: str = 'right',
-                   max_skew: Optional[float] = None) -> JointSeries:
+                   max_skew: Optional[float] = None, alignment: Optional[Alignment] = None) -> JointSeries:
     """The joint_angles node's rule on two sensors' outputs (see module docstring).
 
     ``max_skew`` (s): also leave out outputs whose two samples' stamps differ by
-    more than this (None: the node's rule, every output).
+    more than this (None: the node's rule, every output). ``alignment``: see the
+    module docstring (not with the ``paper`` definition).
     """
     use_valid = definition != 'paper'
     u_keep = upper.valid if use_valid else np.ones(len(upper.index), bool)
@@ -233,6 +199,10 @@ def combine_joints(upper: SensorTrack, forearm: SensorTrack, definition: str, n_
     else:
         Ru = Rotation.from_quat(upper.quat[iu]).as_matrix() if len(iu) else np.zeros((0, 3, 3))
         Rf = Rotation.from_quat(forearm.quat[jf]).as_matrix() if len(jf) else np.zeros((0, 3, 3))
+        if alignment is not None:
+            Ru, Rf, event = alignment.apply(t, Ru, Rf)
+            if isinstance(event, MountingError):
+                raise PipelineError(str(event))
         angles = arm.angles_for(definition, Ru, Rf, side).reshape(-1, 5)
     trigger = np.where(from_upper, upper_name, forearm_name)
     return JointSeries(t, np.asarray(angles).reshape(-1, 5), trigger, arm.joint_names(side))
@@ -243,20 +213,20 @@ def run_core_pipeline(source: Union[Session, Iterable[Reading]], method: str, ra
                       shoulder_sensor: str = 'upper_arm', elbow_sensor: str = 'forearm',
                       definition: str = 'auto', side: str = 'right', max_skew: Optional[float] = None,
                       method_params: Optional[Mapping[str, Any]] = None,
-                      reference: Optional[ReferencePosture] = None, **reading_kw) -> JointSeries:
+                      alignment: Optional[Alignment] = None, **reading_kw) -> JointSeries:
     """Joint angles the live nodes would publish for a simulated session or driver readings.
 
     ``source``: a ``simulate.Session`` (its bytes go through ``session_readings``,
     extra keywords go there) or ``DriverCore`` readings in arrival order.
     ``rate_hz``: the nodes' nominal rate (default: the session's; required for readings).
     ``max_skew``: see ``combine_joints``; ``method_params``: see ``orient_sensor``.
-    ``reference``: remove each sensor's mounting rotation estimated on this
-    posture (module docstring; not with the ``paper`` definition, whose angles
-    come from the paper's formulas).
+    ``alignment``: sensor mounting alignment (module docstring; not with the
+    ``paper`` definition, whose angles come from the paper's formulas; the
+    object keeps its state, give a fresh one per run).
     """
     defn = resolve_definition(definition, method)
-    if reference is not None and defn == 'paper':
-        raise PipelineError('a reference posture needs the exact or isb definition, not paper')
+    if alignment is not None and defn == 'paper':
+        raise PipelineError('mounting alignment needs the exact or isb definition, not paper')
     if isinstance(source, Session):
         readings = session_readings(source, **reading_kw)
         rate = source.rate_hz if rate_hz is None else rate_hz
@@ -279,12 +249,8 @@ def run_core_pipeline(source: Union[Session, Iterable[Reading]], method: str, ra
             raise PipelineError(f'no sample of sensor {name!r} (heard: {", ".join(heard) or "none"})')
         tracks[name] = orient_sensor([readings[k] for k in idx], idx, method, rate,
                                      history_size, magnetic_inclination_deg, method_params)
-    if reference is not None:
-        for name, R_seg in zip((shoulder_sensor, elbow_sensor), reference.segment_rotations()):
-            M = mounting_rotation(tracks[name], R_seg, reference.t0, reference.t1, name)
-            tracks[name] = aligned_track(tracks[name], M)
     return combine_joints(tracks[shoulder_sensor], tracks[elbow_sensor], defn, len(readings),
-                          shoulder_sensor, elbow_sensor, side, max_skew)
+                          shoulder_sensor, elbow_sensor, side, max_skew, alignment)
 
 
 def evaluate_session(series: JointSeries, session: Session, skip: float = 0.0) -> Evaluation:

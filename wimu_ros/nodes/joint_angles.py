@@ -8,22 +8,35 @@ update of either sensor once both have been heard. ``definition``:
 - ``exact``: the same angles computed exactly from the two orientations;
 - ``isb``: ISB-style shoulder and elbow angles from the two orientations;
 - ``auto`` (default): ``paper`` when ``method`` is paper, else ``exact``.
+
+Mounting alignment (``exact`` and ``isb``; wimu_ros.core.mounting): each
+sensor's constant rotation off its segment, from a held reference posture
+(``reference_posture_deg``, the exact angles of the pose, default all zero:
+arm hanging at the side, elbow straight). It is read from ``mounting_file`` at
+start, captured over ``reference_window`` [t0, t1] s after the first output
+(the rest at the start of a session), or captured on request from the last
+``reference_duration`` s by the ``~/capture_reference`` service
+(std_srvs/Trigger; ``~/clear_mounting`` removes it). A capture is saved to
+``mounting_file`` when that is set.
 The maths is wimu_ros.core.arm; this node only subscribes and publishes.
 """
 from __future__ import annotations
 
 from collections import deque
+from pathlib import Path
 
 import numpy as np
 from geometry_msgs.msg import Vector3Stamped
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Imu, JointState
+from std_srvs.srv import Trigger
 
 from wimu_ros.core import arm
+from wimu_ros.core import mounting as core_mounting
 from wimu_ros.core import orientation as core_orientation
 from wimu_ros.core.pipeline import resolve_definition
-from wimu_ros.nodes.params import Param, declare_all
+from wimu_ros.nodes.params import Param, ParameterValueError, declare_all
 
 # deep queues: a busy machine may stall a node for a moment; nothing is lost
 QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
@@ -43,6 +56,23 @@ PARAMS = [
     Param('max_skew', 0.0, 'publish only when the two samples are at most this far apart (s); '
           '0 = on every update with the other sensor\'s latest sample (the paper)',
           check=lambda v: float(v) >= 0.0, allowed='>= 0.0'),
+    Param('mounting_file', '', 'sensor mounting alignment file: read at start if it exists, '
+          'written by every capture (empty: none)'),
+    Param('reference_posture_deg', [0.0, 0.0, 0.0, 0.0, 0.0],
+          'joint angles (deg, exact definition) of the posture held for a mounting capture',
+          check=lambda v: len(v) == 5 and all(np.isfinite(float(a)) for a in v), allowed='5 finite numbers'),
+    Param('reference_heading_deg', 0.0, 'direction the subject faces during the capture (deg CCW from '
+          'magnetic north)', check=lambda v: np.isfinite(float(v)), allowed='a finite number'),
+    Param('reference_estimate_heading', False, 'estimate the heading from the sensors instead'),
+    Param('reference_window', [0.0, 0.0], 'capture the posture over [t0, t1] s after the first output '
+          '([0, 0]: no capture at start)',
+          check=lambda v: len(v) == 2 and (list(v) == [0.0, 0.0] or 0.0 <= float(v[0]) < float(v[1])),
+          allowed='[t0, t1] with 0 <= t0 < t1, or [0.0, 0.0]'),
+    Param('reference_duration', 1.0, 'seconds of samples the ~/capture_reference service uses',
+          check=lambda v: 0.0 < float(v) <= 60.0, allowed='0 < s <= 60'),
+    Param('reference_max_motion_deg', core_mounting.MAX_MOTION_DEG,
+          'refuse a capture when a sensor moved more than this (RMS, deg)',
+          check=lambda v: float(v) > 0.0, allowed='> 0.0'),
 ]
 
 
@@ -68,6 +98,74 @@ class JointAnglesNode(Node):
         self.count = 0
         self.get_logger().info(f'{self.definition} joint angles from {ns}/{cfg["shoulder_sensor"]} '
                                f'and {ns}/{cfg["elbow_sensor"]}')
+        self._setup_alignment(cfg)
+
+    def _setup_alignment(self, cfg: dict) -> None:
+        """Mounting file, start window and capture services (module docstring)."""
+        self.sensor_names = (cfg['shoulder_sensor'], cfg['elbow_sensor'])
+        self.mounting_file = cfg['mounting_file']
+        heading = None if cfg['reference_estimate_heading'] else float(cfg['reference_heading_deg'])
+        self.posture = core_mounting.Posture.from_degrees(cfg['reference_posture_deg'], heading)
+        self.max_motion_deg = float(cfg['reference_max_motion_deg'])
+        t0, t1 = (float(v) for v in cfg['reference_window'])
+        window = None if t1 == 0.0 else core_mounting.PostureWindow(self.posture, t0, t1, self.max_motion_deg,
+                                                                     self.sensor_names)
+        mounting = None
+        if self.mounting_file:
+            if Path(self.mounting_file).exists():
+                try:
+                    mounting = core_mounting.load(self.mounting_file, self.sensor_names)
+                except core_mounting.MountingError as exc:
+                    raise ParameterValueError(f"parameter 'mounting_file': {exc}") from None
+                self.get_logger().info(f'{self.mounting_file}: {mounting.describe()}')
+            else:
+                self.get_logger().info(f'{self.mounting_file} does not exist yet: a capture will write it')
+        if self.definition == 'paper' and (mounting is not None or window is not None):
+            raise ParameterValueError("mounting alignment ('mounting_file', 'reference_window') needs "
+                                      "'definition' exact or isb; the paper definition uses the rpy topics")
+        self.alignment = core_mounting.Alignment(mounting, window)
+        self.recent = core_mounting.RecentPairs(float(cfg['reference_duration']))
+        self.create_service(Trigger, '~/capture_reference', self.on_capture)
+        self.create_service(Trigger, '~/clear_mounting', self.on_clear)
+
+    def on_capture(self, request, response):
+        """Capture the mounting from the last reference_duration seconds of samples."""
+        if self.definition == 'paper':
+            response.success, response.message = False, 'mounting alignment needs definition exact or isb'
+            return response
+        try:
+            m = self.recent.capture(self.posture, self.max_motion_deg, self.sensor_names)
+        except core_mounting.MountingError as exc:
+            response.success, response.message = False, str(exc)
+            self.get_logger().warning(f'capture refused: {exc}')
+            return response
+        if self.alignment.window is not None:
+            self.alignment.window.done = True  # a capture on request replaces the one at start
+        response.success, response.message = True, self._use(m)
+        return response
+
+    def on_clear(self, request, response):
+        self.alignment.mounting = None
+        if self.alignment.window is not None:
+            self.alignment.window.done = True
+        response.success, response.message = True, 'mounting alignment cleared (file left as it is)'
+        self.get_logger().info(response.message)
+        return response
+
+    def _use(self, m: core_mounting.Mounting) -> str:
+        """Make ``m`` the mounting in use, save it when a file is set; the log line."""
+        self.alignment.mounting = m
+        text = m.describe()
+        if self.mounting_file:
+            try:
+                core_mounting.save(m, self.mounting_file)
+            except OSError as exc:
+                text += f'; in use but NOT saved to {self.mounting_file}: {exc}'
+                self.get_logger().warning(text)
+                return text
+            text += f'; saved to {self.mounting_file}'
+        self.get_logger().info(text)
+        return text
 
     def on_rpy(self, role: str, msg: Vector3Stamped) -> None:
         self.on_sample(role, msg.header.stamp, np.array([msg.vector.x, msg.vector.y, msg.vector.z]))
@@ -106,6 +204,16 @@ class JointAnglesNode(Node):
         return Time(sec=t_ns // 1_000_000_000, nanosec=t_ns % 1_000_000_000)
 
     def publish(self, stamp, up, fo) -> None:
+        if self.definition != 'paper':
+            t = stamp.sec + stamp.nanosec * 1e-9
+            self.recent.add(t, up, fo)
+            if self.alignment.active:
+                U, F, event = self.alignment.apply(t, up, fo)
+                up, fo = U[0], F[0]
+                if isinstance(event, core_mounting.Mounting):
+                    self._use(event)
+                elif event is not None:
+                    self.get_logger().error(f'{event}; joint angles go on without alignment')
         angles = arm.angles_for(self.definition, up, fo, self.side)
         msg = JointState()
         msg.header.stamp = stamp

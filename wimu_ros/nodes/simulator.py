@@ -41,6 +41,9 @@ PARAMS = [
     Param('port_file', '', 'file to write the pty path to (empty: only log it)'),
     Param('time_scale', 1.0, 'play the session this many times faster than real time (tests)',
           check=positive, allowed='> 0'),
+    Param('start_rest', -1.0, 'seconds the arm holds its start posture before moving (sweeps and '
+          'free; -1: the speed\'s default, 0 s slow, 3 s fast)',
+          check=lambda v: float(v) == -1.0 or float(v) >= 0.0, allowed='-1 or >= 0'),
 ]
 
 
@@ -69,6 +72,8 @@ class SimulatorNode(Node):
         kwargs = dict(rate_hz=float(cfg['rate_hz']), seed=int(cfg['seed']), speed=cfg['speed'],
                       side=cfg['side'], gyro=bool(cfg['gyro']), sensors=int(cfg['sensors']),
                       inclination_deg=float(cfg['magnetic_inclination_deg']))
+        if float(cfg['start_rest']) >= 0.0:
+            kwargs['start_rest'] = float(cfg['start_rest'])
         if cfg['duration'] == 0:
             sessions = simulate.stream_sessions(cfg['protocol'], **kwargs)
         else:

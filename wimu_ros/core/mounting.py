@@ -1,0 +1,367 @@
+"""Sensor mounting alignment from a held reference posture (an N-pose); no rclpy.
+
+A sensor strapped to a segment is never exactly along it: its axes are off the
+segment's by a constant rotation ``M`` (the mounting). With the segment's
+orientation ``R_segment`` and the sensor's ``R_sensor`` (both sensor/segment
+-> ENU), ``R_segment = R_sensor @ M``. Holding a posture whose joint angles
+are known gives ``R_segment`` of both segments, so ``M`` of each sensor
+follows from the sensors' orientations while the posture is held:
+
+    M = mean_i(R_sensor_i)^T @ R_segment(posture, heading)
+
+(``mean``: the chordal mean of the held samples, scipy ``Rotation.mean``).
+Joint angles are then computed from ``R_sensor @ M`` (``Mounting.apply``).
+
+The posture is given as the five joint angles of the ``exact`` definition
+(``core.arm.joint_angles``, the numbers ``/arm/joint_states`` shows with
+``definition: exact``; all zeros: arm hanging at the side, elbow straight)
+and the subject's heading (rad CCW from magnetic north). When the heading is
+not known, ``estimate_heading`` picks the one that makes the two mountings
+smallest (closed form: the rotation about vertical maximising
+trace(R_segment^T R_sensor) summed over both sensors); this assumes the
+sensors are strapped on roughly as intended.
+
+A capture is refused when the sensors moved: the RMS angle of the samples
+from their mean must be at most ``max_motion_deg`` for each sensor.
+
+Mounting files (YAML, ``save``/``load``, atomic write, strict read: every
+error names the file and field):
+
+    format: wimu_mounting
+    version: 1
+    captured: '2026-12-13T17:00:00+00:00'
+    posture_deg: [0.0, 0.0, 0.0, 0.0, 0.0]
+    heading_deg: 0.0
+    samples: 20
+    sensors:
+      upper_arm: {quaternion_xyzw: [x, y, z, w], offset_deg: 1.0, motion_deg: 0.1}
+      forearm: {...}
+
+``PostureWindow`` collects a capture over stamps [t0, t1) s after the first
+sample it is given (the rest at the start of a recording); ``Alignment`` applies
+a mounting (from a file) and switches to the window's from the first sample
+stamped at or after t1 (samples before it keep the previous mounting, or none).
+The joint_angles node, ``wimu process`` and ``core.pipeline`` use these alike,
+so live and offline give the same numbers. ``RecentPairs`` keeps the last
+seconds of samples for a capture on request (the node's service).
+"""
+from __future__ import annotations
+
+import datetime as _dt
+import math
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Optional, Sequence
+
+import numpy as np
+import yaml
+from scipy.spatial.transform import Rotation
+
+from . import frames, yamlfile
+
+FORMAT = 'wimu_mounting'
+VERSION = 1
+MAX_MOTION_DEG = 3.0
+"""Default limit of the RMS motion of each sensor during a capture (deg)."""
+
+
+STAMP_TOLERANCE = 1e-6
+"""s: a window bound is reached by a stamp up to this much before it."""
+
+
+class MountingError(ValueError):
+    """A capture that cannot give a mounting, or a bad mounting file (names file and field)."""
+
+
+def segment_rotations(angles: Sequence[float], heading: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """(R_upper, R_forearm) (3, 3) of five ``exact`` joint angles (rad), facing ``heading``.
+
+    The exact inverse of ``core.arm.joint_angles`` (``heading`` 0): the upper
+    arm from (elevation, direction + heading, rotation), the forearm from it
+    by the elbow's flexion and forearm rotation.
+    """
+    a = np.asarray(angles, dtype=float)
+    if a.shape != (5,) or not np.all(np.isfinite(a)):
+        raise MountingError(f'posture: expected 5 finite joint angles, got {list(np.ravel(angles))!r}')
+    if not math.isfinite(heading):
+        raise MountingError(f'heading: expected a finite number, got {heading!r}')
+    R_u = frames.rotation_from_angles(a[0], a[1] + heading, a[2])
+    return R_u, frames.forearm_rotation(R_u, a[3], a[4])
+
+
+@dataclass(frozen=True)
+class Posture:
+    """A held posture: five ``exact`` joint angles (rad) and the subject's heading
+    (rad CCW from magnetic north; None: estimate it from the sensors)."""
+
+    angles: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
+    heading: Optional[float] = 0.0
+
+    @classmethod
+    def from_degrees(cls, angles_deg: Sequence[float], heading_deg: Optional[float] = 0.0) -> 'Posture':
+        return cls(tuple(math.radians(float(a)) for a in angles_deg),
+                   None if heading_deg is None else math.radians(float(heading_deg)))
+
+
+@dataclass(frozen=True)
+class Mounting:
+    """Mounting rotations of the shoulder and elbow sensors: R_segment = R_sensor @ M."""
+
+    upper: np.ndarray
+    forearm: np.ndarray
+    names: tuple[str, str] = ('upper_arm', 'forearm')
+    posture: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
+    heading: float = 0.0
+    samples: int = 0
+    motion: tuple[float, float] = (0.0, 0.0)
+    """RMS angle (rad) of each sensor's samples from their mean during the capture."""
+    captured: str = ''
+
+    def apply(self, R_upper: np.ndarray, R_forearm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Segment rotations (..., 3, 3) from sensor rotations (..., 3, 3)."""
+        return np.asarray(R_upper) @ self.upper, np.asarray(R_forearm) @ self.forearm
+
+    def offsets(self) -> tuple[float, float]:
+        """Rotation angle (rad) of each mounting: how far each sensor is off its segment."""
+        return tuple(float(Rotation.from_matrix(M).magnitude()) for M in (self.upper, self.forearm))
+
+    def describe(self) -> str:
+        """One line for logs and service replies."""
+        (ou, of), (mu, mf) = self.offsets(), self.motion
+        return (f'mounting {self.names[0]} {math.degrees(ou):.2f} deg, {self.names[1]} '
+                f'{math.degrees(of):.2f} deg off (from {self.samples} samples, motion '
+                f'{math.degrees(mu):.2f} / {math.degrees(mf):.2f} deg, heading '
+                f'{math.degrees(self.heading):.1f} deg)')
+
+    def to_dict(self) -> dict[str, Any]:
+        def one(M: np.ndarray, offset: float, motion: float) -> dict[str, Any]:
+            q = Rotation.from_matrix(M).as_quat()
+            return {'quaternion_xyzw': [round(float(v), 12) for v in q],
+                    'offset_deg': round(math.degrees(offset), 6), 'motion_deg': round(math.degrees(motion), 6)}
+
+        offsets = self.offsets()
+        return {'format': FORMAT, 'version': VERSION, 'captured': self.captured,
+                'posture_deg': [round(math.degrees(a), 9) for a in self.posture],
+                'heading_deg': round(math.degrees(self.heading), 9), 'samples': int(self.samples),
+                'sensors': {self.names[0]: one(self.upper, offsets[0], self.motion[0]),
+                            self.names[1]: one(self.forearm, offsets[1], self.motion[1])}}
+
+
+def _now_iso() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat()
+
+
+def _rz(h: float) -> np.ndarray:
+    c, s = math.cos(h), math.sin(h)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _mean_and_motion(R: np.ndarray, name: str) -> tuple[np.ndarray, float]:
+    R = np.asarray(R, dtype=float).reshape(-1, 3, 3)
+    if len(R) == 0:
+        raise MountingError(f'sensor {name!r}: no orientation samples to capture the posture from')
+    rot = Rotation.from_matrix(R)
+    mean = rot.mean()
+    motion = float(np.sqrt(np.mean((mean.inv() * rot).magnitude() ** 2)))
+    return mean.as_matrix(), motion
+
+
+def estimate(R_upper: np.ndarray, R_forearm: np.ndarray, posture: Posture = Posture(),
+             max_motion_deg: float = MAX_MOTION_DEG, names: tuple[str, str] = ('upper_arm', 'forearm')
+             ) -> Mounting:
+    """The mountings from sensor rotations (n, 3, 3) recorded while ``posture`` was held.
+
+    Raises MountingError naming the sensor when there are no samples or the
+    sensor moved more than ``max_motion_deg`` (RMS) during the capture.
+    """
+    Ru, mu = _mean_and_motion(R_upper, names[0])
+    Rf, mf = _mean_and_motion(R_forearm, names[1])
+    for name, motion in zip(names, (mu, mf)):
+        if math.degrees(motion) > max_motion_deg:
+            raise MountingError(f'sensor {name!r} moved {math.degrees(motion):.1f} deg (RMS) during the '
+                                f'posture capture (limit {max_motion_deg:g} deg): hold still and capture again')
+    if posture.heading is None:
+        S_u, S_f = segment_rotations(posture.angles, 0.0)
+        A = S_u @ Ru.T + S_f @ Rf.T  # trace(Rz(h) A) = cos h (A00 + A11) + sin h (A01 - A10) + A22
+        heading = math.atan2(A[0, 1] - A[1, 0], A[0, 0] + A[1, 1])
+    else:
+        heading = float(posture.heading)
+    S_u, S_f = segment_rotations(posture.angles, heading)
+    n = min(len(np.reshape(R_upper, (-1, 9))), len(np.reshape(R_forearm, (-1, 9))))
+    return Mounting(Ru.T @ S_u, Rf.T @ S_f, tuple(names), tuple(float(a) for a in posture.angles),
+                    heading, n, (mu, mf), _now_iso())
+
+
+@dataclass
+class PostureWindow:
+    """A capture over stamps [t0, t1) s after the first sample given to ``feed``."""
+
+    posture: Posture
+    t0: float
+    t1: float
+    max_motion_deg: float = MAX_MOTION_DEG
+    names: tuple[str, str] = ('upper_arm', 'forearm')
+    start: Optional[float] = None
+    done: bool = False
+    _upper: list = field(default_factory=list)
+    _forearm: list = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.t0) and math.isfinite(self.t1) and 0.0 <= self.t0 < self.t1):
+            raise MountingError(f'reference window: expected 0 <= t0 < t1 (s), got [{self.t0}, {self.t1}]')
+
+    def feed(self, t: np.ndarray, R_upper: np.ndarray, R_forearm: np.ndarray
+             ) -> tuple[Optional[int], Optional[Mounting]]:
+        """Samples (m,) s with rotations (m, 3, 3), in stamp order, in any chunks.
+
+        Returns (k, mounting) once: k is the index in this chunk of the first
+        sample stamped at or after t1, from which on the mounting applies;
+        (None, None) otherwise. Raises MountingError (once, at k) when the
+        window's samples cannot give a mounting.
+        """
+        t = np.asarray(t, dtype=float).reshape(-1)
+        if self.done or t.size == 0:
+            return None, None
+        if self.start is None:
+            self.start = float(t[0])
+        # stamps exactly on a bound count as reached whatever the float rounding of
+        # seconds since the epoch (about 2e-7 s): bounds are compared 1 us early
+        rel = t - self.start + STAMP_TOLERANCE
+        pick = (rel >= self.t0) & (rel < self.t1)
+        self._upper += list(np.asarray(R_upper, dtype=float).reshape(-1, 3, 3)[pick])
+        self._forearm += list(np.asarray(R_forearm, dtype=float).reshape(-1, 3, 3)[pick])
+        after = np.flatnonzero(rel >= self.t1)
+        if after.size == 0:
+            return None, None
+        self.done = True
+        Ru, Rf = np.array(self._upper).reshape(-1, 3, 3), np.array(self._forearm).reshape(-1, 3, 3)
+        self._upper, self._forearm = [], []
+        try:
+            return int(after[0]), estimate(Ru, Rf, self.posture, self.max_motion_deg, self.names)
+        except MountingError as exc:
+            raise MountingError(f'reference window [{self.t0:g}, {self.t1:g}) s: {exc}') from None
+
+
+class Alignment:
+    """What the joint angles use: a mounting (from a file, or none yet), replaced
+    by the one a ``PostureWindow`` captures from the sample it completes on."""
+
+    def __init__(self, mounting: Optional[Mounting] = None, window: Optional[PostureWindow] = None) -> None:
+        self.mounting = mounting
+        self.window = window
+
+    @property
+    def active(self) -> bool:
+        return self.mounting is not None or (self.window is not None and not self.window.done)
+
+    def apply(self, t: np.ndarray, R_upper: np.ndarray, R_forearm: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray, Optional[Mounting | MountingError]]:
+        """Segment rotations for samples (m,) s with sensor rotations (m, 3, 3), and what
+        happened in this call: the mounting the window captured, the MountingError of a
+        failed capture (the samples go on with the previous mounting), or None."""
+        Ru = np.array(R_upper, dtype=float).reshape(-1, 3, 3)
+        Rf = np.array(R_forearm, dtype=float).reshape(-1, 3, 3)
+        k, event = None, None
+        if self.window is not None and not self.window.done:
+            try:
+                k, event = self.window.feed(t, Ru, Rf)
+            except MountingError as exc:
+                event = exc
+        if self.mounting is not None:
+            Ru, Rf = self.mounting.apply(Ru, Rf)
+        if isinstance(event, Mounting):
+            Ru[k:], Rf[k:] = event.apply(np.asarray(R_upper, dtype=float).reshape(-1, 3, 3)[k:],
+                                         np.asarray(R_forearm, dtype=float).reshape(-1, 3, 3)[k:])
+            self.mounting = event
+        return Ru, Rf, event
+
+
+class RecentPairs:
+    """The last ``duration`` seconds of (stamp, R_upper, R_forearm), for a capture on request."""
+
+    def __init__(self, duration: float = 1.0, max_len: int = 10_000) -> None:
+        if not (math.isfinite(duration) and duration > 0):
+            raise MountingError(f'reference duration: expected a positive number of seconds, got {duration!r}')
+        self.duration = float(duration)
+        self._items: deque = deque(maxlen=max_len)
+
+    def add(self, stamp: float, R_upper: np.ndarray, R_forearm: np.ndarray) -> None:
+        self._items.append((stamp, np.asarray(R_upper, dtype=float), np.asarray(R_forearm, dtype=float)))
+        while self._items and self._items[0][0] < stamp - self.duration - STAMP_TOLERANCE:
+            self._items.popleft()
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def capture(self, posture: Posture, max_motion_deg: float = MAX_MOTION_DEG,
+                names: tuple[str, str] = ('upper_arm', 'forearm')) -> Mounting:
+        """The mounting from the samples kept (MountingError when there are none or they moved)."""
+        if not self._items:
+            raise MountingError(f'no joint samples in the last {self.duration:g} s to capture the posture from '
+                                '(are both sensors publishing orientations?)')
+        Ru = np.array([i[1] for i in self._items])
+        Rf = np.array([i[2] for i in self._items])
+        return estimate(Ru, Rf, posture, max_motion_deg, names)
+
+
+# ------------------------------------------------------------------ file I/O
+
+def save(mounting: Mounting, path) -> Path:
+    """Write atomically (``yamlfile.write_atomic``)."""
+    return yamlfile.write_atomic(path, '# wimu_ros sensor mounting alignment (R_segment = R_sensor * quaternion)\n'
+                                 + yaml.safe_dump(mounting.to_dict(), sort_keys=False, default_flow_style=None))
+
+
+def _fail(path: str, fld: str, msg: str) -> MountingError:
+    return MountingError(f'{path}: {fld}: {msg}')
+
+
+def _numbers(path: str, data: dict, fld: str, n: int, where: str = '') -> list[float]:
+    v = data.get(fld)
+    name = where + fld
+    if not isinstance(v, list) or len(v) != n:
+        raise _fail(path, name, f'expected a list of {n} numbers, got {v!r}')
+    for x in v:
+        if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
+            raise _fail(path, name, f'expected finite numbers, got {x!r}')
+    return [float(x) for x in v]
+
+
+def from_dict(data: Any, names: tuple[str, str], source: str = '<memory>') -> Mounting:
+    """A Mounting from a parsed file for the shoulder and elbow sensors ``names``."""
+    if not isinstance(data, dict):
+        raise _fail(source, '<top>', f'expected a mapping, got {type(data).__name__}')
+    if data.get('format') != FORMAT:
+        raise _fail(source, 'format', f'{data.get("format")!r}: not a wimu_ros mounting file (expected {FORMAT!r})')
+    if data.get('version') != VERSION:
+        raise _fail(source, 'version', f'{data.get("version")!r}: this wimu_ros reads version {VERSION}')
+    posture = _numbers(source, data, 'posture_deg', 5)
+    heading = data.get('heading_deg', 0.0)
+    if isinstance(heading, bool) or not isinstance(heading, (int, float)) or not math.isfinite(heading):
+        raise _fail(source, 'heading_deg', f'expected a finite number, got {heading!r}')
+    sensors = data.get('sensors')
+    if not isinstance(sensors, dict):
+        raise _fail(source, 'sensors', f'expected a mapping of sensor name to mounting, got {sensors!r}')
+    mats, motions = [], []
+    for name in names:
+        entry = sensors.get(name)
+        if not isinstance(entry, dict):
+            raise _fail(source, f'sensors.{name}', f'missing (the file has: {", ".join(map(str, sensors)) or "none"})')
+        q = np.array(_numbers(source, entry, 'quaternion_xyzw', 4, f'sensors.{name}.'))
+        norm = float(np.linalg.norm(q))
+        if abs(norm - 1.0) > 1e-6:
+            raise _fail(source, f'sensors.{name}.quaternion_xyzw', f'is not a unit quaternion (norm {norm:.9f})')
+        mats.append(Rotation.from_quat(q).as_matrix())
+        motion = entry.get('motion_deg', 0.0)
+        motions.append(math.radians(float(motion)) if isinstance(motion, (int, float)) else 0.0)
+    samples = data.get('samples', 0)
+    captured = data.get('captured', '')
+    return Mounting(mats[0], mats[1], tuple(names), tuple(math.radians(a) for a in posture),
+                    math.radians(float(heading)), int(samples) if isinstance(samples, int) else 0,
+                    (motions[0], motions[1]), str(captured))
+
+
+def load(path, names: tuple[str, str] = ('upper_arm', 'forearm')) -> Mounting:
+    """Read and validate a mounting file for the shoulder and elbow sensors ``names``."""
+    return from_dict(yamlfile.read(path, MountingError), tuple(names), str(path))

@@ -1,0 +1,51 @@
+"""YAML files of the package (calibration, mounting): atomic write, read with located errors."""
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+
+def write_atomic(path, text: str) -> Path:
+    """Write ``text`` to ``path`` atomically: a temp file in the same folder, fsync,
+    os.replace, then fsync of the folder (where the platform allows it)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f'.{path.name}.', suffix='.tmp', dir=path.parent)
+    try:
+        with os.fdopen(fd, 'w', encoding='utf-8') as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    try:
+        dfd = os.open(path.parent, os.O_RDONLY)
+    except OSError:
+        return path
+    try:
+        os.fsync(dfd)
+    finally:
+        os.close(dfd)
+    return path
+
+
+def read(path, error: type[Exception]) -> Any:
+    """The parsed YAML of ``path``; ``error`` (naming the file, and line and column
+    of a syntax error) when it cannot be read or parsed."""
+    path = str(path)
+    try:
+        with open(path, encoding='utf-8') as fh:
+            return yaml.safe_load(fh)
+    except OSError as exc:
+        raise error(f'{path}: cannot read: {exc.strerror}') from None
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, 'problem_mark', None)
+        where = f' at line {mark.line + 1}, column {mark.column + 1}' if mark else ''
+        raise error(f'{path}: not valid YAML{where}: {getattr(exc, "problem", exc)}') from None
