@@ -71,7 +71,7 @@ wimu_joint_angles:
     # direction the subject faces then (deg CCW from magnetic north), or estimate it
     reference_heading_deg: 0.0
     reference_estimate_heading: false
-    # capture over [t0, t1] s after the first output (held at the session start);
+    # capture over [t0, t1) s after the first output (held at the session start);
     # [0.0, 0.0] = only on request: ros2 service call /wimu_joint_angles/capture_reference
     # std_srvs/srv/Trigger (uses the last reference_duration s)
     reference_window: [0.0, 0.0]

@@ -15,7 +15,7 @@ from rosbags.rosbag1 import Writer as Writer1
 from rosbags.typesys import Stores, get_typestore
 
 from wimu_ros.bag import writer as wr
-from wimu_ros.bag.processor import ProcessOptions, process
+from wimu_ros.bag.processor import AlignmentError, ProcessOptions, process
 from wimu_ros.bag.reader import BagReader
 from wimu_ros.bag.simulated import write_session
 from wimu_ros.core import arm
@@ -303,22 +303,42 @@ def test_process_mounting_alignment_matches_the_core_and_its_file(tmp_path):
     process(bag, plain_path, ProcessOptions(**common))
     fil, plain = joint_series(tmp_path / 'file.bag', '/arm/joint_states'), joint_series(plain_path, '/arm/joint_states')
     end = stamps[0] + 3_000_000_000
-    for t in stamps:
-        np.testing.assert_allclose(fil[t], win[t] if t >= end else fil[t], atol=1e-12)
-        if t < end:
-            np.testing.assert_allclose(win[t], plain[t], atol=1e-12)
     ref = joint_series(bag, '/reference/joint_states')
-    rmse = lambda series: np.degrees(np.sqrt(np.mean([(series[t] - ref[t]) ** 2 for t in stamps if t >= end],  # noqa: E731
-                                                     axis=0)))
-    assert rmse(fil).max() < 0.3 < rmse(plain).max()
+
+    def rmse(series, keep):
+        return np.degrees(np.sqrt(np.mean([(series[t] - ref[t]) ** 2 for t in stamps if keep(t)], axis=0)))
+
+    for t in stamps:
+        if t >= end:
+            np.testing.assert_allclose(fil[t], win[t], atol=1e-12)
+        else:
+            np.testing.assert_allclose(win[t], plain[t], atol=1e-12)
+    # during the rest (after the filter's first second) only the file's run is aligned
+    rest = lambda t: stamps[0] + 1_000_000_000 <= t < end  # noqa: E731
+    assert rmse(fil, rest).max() < 0.2 < rmse(plain, rest).max()
+    moving = lambda t: t >= end  # noqa: E731
+    assert rmse(fil, moving).max() < 0.3 < rmse(plain, moving).max()
 
 
 def test_process_alignment_errors_name_the_problem(tmp_path):
-    with pytest.raises(ValueError, match=r"reference window \[0, 2\) s: sensor '\w+' moved"):
+    # the capture fails as in the live node: the bag is written, unaligned, and the error says so
+    with pytest.raises(AlignmentError, match=r"reference window \[0, 2\) s: sensor '\w+' moved .*/a\.bag is "
+                                             r'complete but its joint angles are not aligned'):
         process(FREE, tmp_path / 'a.bag', ProcessOptions(reference_window=(0.0, 2.0)))
-    with pytest.raises(ValueError, match=r'reference window \[20.0, 30.0\] s: the joint outputs end before'):
+    assert topic_counts(tmp_path / 'a.bag')['/arm/joint_states'] == 200
+    with pytest.raises(AlignmentError, match=r'reference window \[20, 30\) s: the joint outputs end before'):
         process(FREE, tmp_path / 'b.bag', ProcessOptions(reference_window=(20.0, 30.0)))
-    with pytest.raises(ValueError, match='needs the exact or isb definition, not paper'):
-        process(FREE, tmp_path / 'c.bag', ProcessOptions(method='paper', reference_window=(0.0, 1.0)))
-    with pytest.raises(ValueError, match='absent.yaml: cannot read'):
-        process(FREE, tmp_path / 'd.bag', ProcessOptions(mounting_file=str(tmp_path / 'absent.yaml')))
+    # settings that cannot work are refused before anything is written
+    for k, (opts, message) in enumerate([
+            (dict(method='paper', reference_window=(0.0, 1.0)), 'needs the exact or isb definition, not paper'),
+            (dict(mounting_file=str(tmp_path / 'absent.yaml')), 'absent.yaml: cannot read'),
+            (dict(save_mounting=str(tmp_path / 'm.yaml'), mounting_file=str(tmp_path / 'absent.yaml')),
+             'save_mounting needs a reference window'),
+            (dict(reference_window=(0.0, 1.0), reference_max_motion_deg=0.0),
+             'max motion: expected a positive number of degrees, got 0.0'),
+            (dict(reference_window=(0.0, 1.0), reference_posture_deg=(0.0, float('nan'), 0.0, 0.0, 0.0)),
+             'posture: expected 5 finite joint angles'),
+            (dict(reference_window=(2.0, 1.0)), r'reference window: expected 0 <= t0 < t1')]):
+        with pytest.raises(ValueError, match=message):
+            process(FREE, tmp_path / f'refused{k}.bag', ProcessOptions(**opts))
+        assert not (tmp_path / f'refused{k}.bag').exists()

@@ -68,8 +68,10 @@ class Harness:
     def log(self) -> str:
         return open(self.log_path).read()
 
-    def send(self, rotations: list[dict[str, np.ndarray]]) -> list[np.ndarray]:
-        """One sample of each sensor per entry, 50 ms apart; the joint states they give."""
+    def send(self, rotations: list[dict[str, np.ndarray]], expect: int | None = None) -> list[np.ndarray]:
+        """One sample of each sensor per entry, 50 ms apart; the joint states they give
+        (``expect``: how many, default one per entry)."""
+        expect = len(rotations) if expect is None else expect
         first = len(self.out)
         for rots in rotations:
             self.t_ns += 50_000_000
@@ -78,14 +80,19 @@ class Harness:
                 msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(self.t_ns, 10**9)
                 msg.header.frame_id = s
                 o = msg.orientation
-                o.x, o.y, o.z, o.w = (float(v) for v in Rotation.from_matrix(R).as_quat())
+                o.x, o.y, o.z, o.w = ((float('nan'),) * 4 if R is None
+                                      else (float(v) for v in Rotation.from_matrix(R).as_quat()))
                 msg.orientation_covariance[0] = 1e-3
                 self.pubs[s].publish(msg)
             self.rclpy.spin_once(self.node, timeout_sec=0.005)
         deadline = time.monotonic() + 15
-        while len(self.out) < first + len(rotations) and time.monotonic() < deadline:
+        while len(self.out) < first + expect and time.monotonic() < deadline:
             self.rclpy.spin_once(self.node, timeout_sec=0.05)
-        assert len(self.out) == first + len(rotations), (len(self.out) - first, self.log())
+        if expect < len(rotations):
+            end = time.monotonic() + 0.5  # nothing more comes (not a timing assertion: counted after)
+            while time.monotonic() < end:
+                self.rclpy.spin_once(self.node, timeout_sec=0.05)
+        assert len(self.out) == first + expect, (len(self.out) - first, self.log())
         return [np.array(m.position) for m in self.out[first:]]
 
     def call(self, name: str):
@@ -112,14 +119,17 @@ def stop(proc) -> int:
 
 def test_capture_on_request_refusal_clear_and_file(ros_env, rclpy_context, tmp_path):
     mfile = tmp_path / 'mounting.yaml'
-    params = [f'mounting_file:={mfile}', 'reference_duration:=0.5',
-              'reference_posture_deg:=[' + ','.join(str(a) for a in HELD_DEG) + ']']
+    # whole numbers for float parameters, as users type them
+    params = [f'mounting_file:={mfile}', 'reference_duration:=0.5', 'reference_heading_deg:=0',
+              'reference_posture_deg:=[' + ','.join(str(int(a)) for a in HELD_DEG) + ']']
     proc = start_node(ros_env, tmp_path / 'node.log', *params)
     h = Harness(proc, tmp_path / 'node.log')
     try:
         refused = h.call('capture_reference')
         assert not refused.success and 'no joint samples in the last 0.5 s' in refused.message
         held = sensor_rotations(np.radians(HELD_DEG))
+        # a NaN orientation is dropped: its stamp gives no joint state, the node goes on
+        assert h.send([{'upper_arm': None, 'forearm': held['forearm']}], expect=0) == []
         before = h.send([held] * 20)
         # not aligned yet: the sensors' 2-3 deg mounting is in the angles
         assert np.max(np.abs(before[-1] - np.radians(HELD_DEG))) > math.radians(1.0)
@@ -175,6 +185,9 @@ def test_start_up_errors_name_parameter_file_and_field(ros_env, tmp_path):
          "mounting alignment ('mounting_file', 'reference_window') needs 'definition' exact or isb"),
         (['reference_window:=[3.0,1.0]'], "parameter 'reference_window' = "),
         (['reference_posture_deg:=[1.0,2.0]'], "parameter 'reference_posture_deg' = "),
+        (['reference_heading_deg:=north'], "parameter 'reference_heading_deg' has the wrong type: expected a "
+                                           "number like 0.0, got 'north'"),
+        (['reference_window:=[1.0,.inf]'], "parameter 'reference_window' = "),
     ]
     for k, (params, message) in enumerate(cases):
         log = tmp_path / f'err{k}.log'

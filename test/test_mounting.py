@@ -160,6 +160,13 @@ def test_file_round_trip_and_strict_errors(tmp_path):
     p = broken(lambda d: d['sensors']['fa'].update(quaternion_xyzw=[0.0, 0.0, 0.0, 2.0]))
     with pytest.raises(mt.MountingError, match=rf'{p}: sensors.fa.quaternion_xyzw: is not a unit quaternion'):
         mt.load(p, ('ua', 'fa'))
+    # a quaternion rounded by hand to 4 digits is taken (normalised); NaN motion is not
+    rounded = [round(v, 4) for v in yaml.safe_load(path.read_text())['sensors']['fa']['quaternion_xyzw']]
+    p = broken(lambda d: d['sensors']['fa'].update(quaternion_xyzw=rounded), 'rounded.yaml')
+    assert math.degrees(angle_between(mt.load(p, ('ua', 'fa')).forearm, m.forearm)) < 0.02
+    p = broken(lambda d: d['sensors']['ua'].update(motion_deg=float('nan')))
+    with pytest.raises(mt.MountingError, match=rf'{p}: sensors.ua.motion_deg: expected a finite number'):
+        mt.load(p, ('ua', 'fa'))
     p = broken(lambda d: d.update(posture_deg=[1.0, 2.0]))
     with pytest.raises(mt.MountingError, match=rf'{p}: posture_deg: expected a list of 5 numbers'):
         mt.load(p, ('ua', 'fa'))
@@ -172,3 +179,38 @@ def test_file_round_trip_and_strict_errors(tmp_path):
         mt.load(p)
     with pytest.raises(mt.MountingError, match='cannot read'):
         mt.load(tmp_path / 'absent.yaml')
+
+
+def test_window_ends_at_the_first_sample_past_it_in_arrival_order():
+    """Stamps out of order (two topics delivered late): what counts is the same in
+    any chunks; a sample stamped inside the window that arrives after it ended is out."""
+    posture = mt.Posture.from_degrees(POSTURE_DEG)
+    t = np.array([0.0, 0.5, 1.0, 0.9, 1.1])
+    Ru, Rf = sensors_in(posture.angles, 0.0, n=5)
+    whole = mt.PostureWindow(posture, 0.0, 1.0)
+    k, m = whole.feed(t, Ru, Rf)
+    assert k == 2 and m.samples == 2
+    single = mt.PostureWindow(posture, 0.0, 1.0)
+    events = [single.feed(t[i:i + 1], Ru[i:i + 1], Rf[i:i + 1]) for i in range(5)]
+    assert [e[1] is not None for e in events] == [False, False, True, False, False]
+    assert events[2][1].samples == 2
+
+
+def test_non_finite_samples_are_left_out_and_settings_checked():
+    posture = mt.Posture.from_degrees(POSTURE_DEG)
+    Ru, Rf = sensors_in(posture.angles, 0.0, n=6)
+    Ru[2, 0, 0] = np.nan
+    m = mt.estimate(Ru, Rf, posture)
+    assert math.degrees(angle_between(m.upper, M_UPPER)) < 1e-7
+    recent = mt.RecentPairs(1.0)
+    recent.add(0.0, Ru[2], Rf[2])
+    recent.add(float('nan'), Ru[0], Rf[0])
+    assert len(recent) == 0
+    window = mt.Alignment(window=mt.PostureWindow(posture, 0.0, 0.25))
+    U, F, event = window.apply(np.arange(6) * 0.05, Ru, Rf)
+    assert isinstance(event, mt.Mounting) and event.samples == 4  # 0, 0.05, 0.15, 0.2 s
+    assert np.isnan(U[2, 0, 0]) and np.all(np.isfinite(np.delete(U, 2, axis=0)))
+    with pytest.raises(mt.MountingError, match='max motion: expected a positive number'):
+        mt.PostureWindow(posture, 0.0, 1.0, max_motion_deg=float('nan'))
+    with pytest.raises(mt.MountingError, match='heading: expected a finite number'):
+        mt.estimate(Ru, Rf, mt.Posture(posture.angles, float('inf')))

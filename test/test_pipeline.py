@@ -167,6 +167,8 @@ def test_reference_window_recovers_each_sensors_mounting_rotation():
 def test_alignment_errors_name_the_problem(gyro_session):
     with pytest.raises(PipelineError, match='exact or isb definition, not paper'):
         run_core_pipeline(gyro_session, 'paper', alignment=start_alignment(gyro_session, 0.0, 1.0))
+    with pytest.raises(PipelineError, match=r'reference window \[50, 60\) s: the joint outputs end before it does'):
+        run_core_pipeline(gyro_session, 'fused', alignment=start_alignment(gyro_session, 50.0, 60.0))
     # the free motion does not hold still: the capture is refused, naming sensor and window
     with pytest.raises(PipelineError, match=r"reference window \[0, 2\) s: sensor 'forearm' moved \d+\.\d deg \(RMS\)"):
         run_core_pipeline(gyro_session, 'fused', alignment=start_alignment(gyro_session, 0.0, 2.0))

@@ -47,6 +47,12 @@ from wimu_ros.core.pairing import DtRule, Pairer
 ORIENTATION_VAR = math.radians(2.0) ** 2
 """Orientation variance reported on valid estimates (the orientation node's value)."""
 JOINT_TOPIC = '/arm/joint_states'
+
+
+class AlignmentError(ValueError):
+    """The mounting alignment asked for did not happen; the output bag is complete without it."""
+
+
 DEFINITIONS = ('auto', 'paper', 'exact', 'isb')
 
 
@@ -95,9 +101,9 @@ class ProcessOptions:
 
     def alignment(self) -> core_mounting.Alignment | None:
         """The joint angles' mounting alignment from these options (None: none asked)."""
+        if self.save_mounting and self.reference_window is None:
+            raise ValueError('save_mounting needs a reference window to capture the mounting from')
         if not self.mounting_file and self.reference_window is None:
-            if self.save_mounting:
-                raise ValueError('save_mounting needs a reference window to capture the mounting from')
             return None
         if self.resolved_definition() == 'paper':
             raise ValueError('mounting alignment needs the exact or isb definition, not paper')
@@ -182,6 +188,7 @@ class JointMerger:
         self.definition = definition
         self.alignment = alignment
         self.captured: list[core_mounting.Mounting] = []
+        self.errors: list[core_mounting.MountingError] = []
         self.side = side
         self.names = names
         self.max_queue = max_queue
@@ -234,8 +241,8 @@ class JointMerger:
         if self.alignment is not None:
             U, F, event = self.alignment.apply(np.asarray(stamps, dtype=np.int64) * 1e-9, U, F)
             if isinstance(event, core_mounting.MountingError):
-                raise event
-            if event is not None:
+                self.errors.append(event)  # as the node: logged, the angles go on
+            elif event is not None:
                 self.captured.append(event)
         angles = arm.angles_for(self.definition, U, F, self.side)
         return list(zip(stamps, logs, np.asarray(angles).reshape(-1, 5)))
@@ -386,13 +393,17 @@ def process(inp: str | Path, out: str | Path, opts: ProcessOptions | None = None
         report.pairs = {t.name: t.count for t in tracks.values()}
         for m in merger.captured:
             report.notes.append(m.describe())
-        if opts.reference_window is not None and len(roles) == 2 and not merger.captured:
-            raise ValueError(f'{inp}: reference window {list(opts.reference_window)} s: the joint outputs end '
-                             'before it does, no mounting captured')
         if opts.save_mounting and merger.captured:
             core_mounting.save(merger.captured[-1], opts.save_mounting)
             report.notes.append(f'mounting saved to {opts.save_mounting}')
     progress.finish(summary(report, out))
+    problem = str(merger.errors[0]) if merger.errors else None
+    if problem is None and opts.reference_window is not None and len(roles) == 2 and not merger.captured:
+        t0, t1 = opts.reference_window
+        problem = f'reference window [{t0:g}, {t1:g}) s: the joint outputs end before it does, no mounting captured'
+    if problem:
+        raise AlignmentError(f'{inp}: {problem}; {out} is complete but its joint angles are not aligned '
+                             '(as the live node would publish them)')
     return report
 
 

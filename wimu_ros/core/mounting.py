@@ -157,8 +157,21 @@ def _rz(h: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
+def _finite(R: np.ndarray) -> np.ndarray:
+    """(n,) True where a rotation (n, 3, 3) has only finite entries."""
+    return np.all(np.isfinite(R.reshape(len(R), 9)), axis=1)
+
+
+def check_settings(posture: Posture, max_motion_deg: float) -> None:
+    """MountingError naming the setting when the posture or the motion limit cannot be used."""
+    segment_rotations(posture.angles, 0.0 if posture.heading is None else posture.heading)
+    if isinstance(max_motion_deg, bool) or not (math.isfinite(max_motion_deg) and max_motion_deg > 0):
+        raise MountingError(f'max motion: expected a positive number of degrees, got {max_motion_deg!r}')
+
+
 def _mean_and_motion(R: np.ndarray, name: str) -> tuple[np.ndarray, float]:
     R = np.asarray(R, dtype=float).reshape(-1, 3, 3)
+    R = R[_finite(R)]
     if len(R) == 0:
         raise MountingError(f'sensor {name!r}: no orientation samples to capture the posture from')
     rot = Rotation.from_matrix(R)
@@ -172,9 +185,10 @@ def estimate(R_upper: np.ndarray, R_forearm: np.ndarray, posture: Posture = Post
              ) -> Mounting:
     """The mountings from sensor rotations (n, 3, 3) recorded while ``posture`` was held.
 
-    Raises MountingError naming the sensor when there are no samples or the
-    sensor moved more than ``max_motion_deg`` (RMS) during the capture.
+    Raises MountingError naming the sensor when there are no (finite) samples
+    or the sensor moved more than ``max_motion_deg`` (RMS) during the capture.
     """
+    check_settings(posture, max_motion_deg)
     Ru, mu = _mean_and_motion(R_upper, names[0])
     Rf, mf = _mean_and_motion(R_forearm, names[1])
     for name, motion in zip(names, (mu, mf)):
@@ -210,6 +224,7 @@ class PostureWindow:
     def __post_init__(self) -> None:
         if not (math.isfinite(self.t0) and math.isfinite(self.t1) and 0.0 <= self.t0 < self.t1):
             raise MountingError(f'reference window: expected 0 <= t0 < t1 (s), got [{self.t0}, {self.t1}]')
+        check_settings(self.posture, self.max_motion_deg)
 
     def feed(self, t: np.ndarray, R_upper: np.ndarray, R_forearm: np.ndarray
              ) -> tuple[Optional[int], Optional[Mounting]]:
@@ -228,10 +243,15 @@ class PostureWindow:
         # stamps exactly on a bound count as reached whatever the float rounding of
         # seconds since the epoch (about 2e-7 s): bounds are compared 1 us early
         rel = t - self.start + STAMP_TOLERANCE
-        pick = (rel >= self.t0) & (rel < self.t1)
-        self._upper += list(np.asarray(R_upper, dtype=float).reshape(-1, 3, 3)[pick])
-        self._forearm += list(np.asarray(R_forearm, dtype=float).reshape(-1, 3, 3)[pick])
         after = np.flatnonzero(rel >= self.t1)
+        pick = (rel >= self.t0) & (rel < self.t1)
+        if after.size:
+            pick[after[0]:] = False  # the window ends at the first sample past it, in arrival order
+        Ru = np.asarray(R_upper, dtype=float).reshape(-1, 3, 3)
+        Rf = np.asarray(R_forearm, dtype=float).reshape(-1, 3, 3)
+        pick &= _finite(Ru) & _finite(Rf)
+        self._upper += list(Ru[pick])
+        self._forearm += list(Rf[pick])
         if after.size == 0:
             return None, None
         self.done = True
@@ -268,6 +288,8 @@ class Alignment:
                 k, event = self.window.feed(t, Ru, Rf)
             except MountingError as exc:
                 event = exc
+            except ValueError as exc:  # e.g. numpy's LinAlgError: reported, never raised into a node
+                event = MountingError(f'reference window [{self.window.t0:g}, {self.window.t1:g}) s: {exc}')
         if self.mounting is not None:
             Ru, Rf = self.mounting.apply(Ru, Rf)
         if isinstance(event, Mounting):
@@ -280,14 +302,18 @@ class Alignment:
 class RecentPairs:
     """The last ``duration`` seconds of (stamp, R_upper, R_forearm), for a capture on request."""
 
-    def __init__(self, duration: float = 1.0, max_len: int = 10_000) -> None:
+    def __init__(self, duration: float = 1.0) -> None:
         if not (math.isfinite(duration) and duration > 0):
             raise MountingError(f'reference duration: expected a positive number of seconds, got {duration!r}')
         self.duration = float(duration)
-        self._items: deque = deque(maxlen=max_len)
+        self._items: deque = deque()
 
     def add(self, stamp: float, R_upper: np.ndarray, R_forearm: np.ndarray) -> None:
-        self._items.append((stamp, np.asarray(R_upper, dtype=float), np.asarray(R_forearm, dtype=float)))
+        """One joint sample (non-finite rotations are left out)."""
+        Ru, Rf = np.asarray(R_upper, dtype=float), np.asarray(R_forearm, dtype=float)
+        if not (math.isfinite(stamp) and np.all(np.isfinite(Ru)) and np.all(np.isfinite(Rf))):
+            return
+        self._items.append((stamp, Ru, Rf))
         while self._items and self._items[0][0] < stamp - self.duration - STAMP_TOLERANCE:
             self._items.popleft()
 
@@ -350,11 +376,13 @@ def from_dict(data: Any, names: tuple[str, str], source: str = '<memory>') -> Mo
             raise _fail(source, f'sensors.{name}', f'missing (the file has: {", ".join(map(str, sensors)) or "none"})')
         q = np.array(_numbers(source, entry, 'quaternion_xyzw', 4, f'sensors.{name}.'))
         norm = float(np.linalg.norm(q))
-        if abs(norm - 1.0) > 1e-6:
-            raise _fail(source, f'sensors.{name}.quaternion_xyzw', f'is not a unit quaternion (norm {norm:.9f})')
-        mats.append(Rotation.from_quat(q).as_matrix())
+        if abs(norm - 1.0) > 1e-3:  # rounded by hand to a few digits is fine; it is normalised
+            raise _fail(source, f'sensors.{name}.quaternion_xyzw', f'is not a unit quaternion (norm {norm:.6f})')
+        mats.append(Rotation.from_quat(q / norm).as_matrix())
         motion = entry.get('motion_deg', 0.0)
-        motions.append(math.radians(float(motion)) if isinstance(motion, (int, float)) else 0.0)
+        if isinstance(motion, bool) or not isinstance(motion, (int, float)) or not math.isfinite(motion):
+            raise _fail(source, f'sensors.{name}.motion_deg', f'expected a finite number, got {motion!r}')
+        motions.append(math.radians(float(motion)))
     samples = data.get('samples', 0)
     captured = data.get('captured', '')
     return Mounting(mats[0], mats[1], tuple(names), tuple(math.radians(a) for a in posture),

@@ -249,8 +249,12 @@ def run_core_pipeline(source: Union[Session, Iterable[Reading]], method: str, ra
             raise PipelineError(f'no sample of sensor {name!r} (heard: {", ".join(heard) or "none"})')
         tracks[name] = orient_sensor([readings[k] for k in idx], idx, method, rate,
                                      history_size, magnetic_inclination_deg, method_params)
-    return combine_joints(tracks[shoulder_sensor], tracks[elbow_sensor], defn, len(readings),
-                          shoulder_sensor, elbow_sensor, side, max_skew, alignment)
+    series = combine_joints(tracks[shoulder_sensor], tracks[elbow_sensor], defn, len(readings),
+                            shoulder_sensor, elbow_sensor, side, max_skew, alignment)
+    if alignment is not None and alignment.window is not None and not alignment.window.done:
+        raise PipelineError(f'reference window [{alignment.window.t0:g}, {alignment.window.t1:g}) s: the joint '
+                            'outputs end before it does, no mounting captured')
+    return series
 
 
 def evaluate_session(series: JointSeries, session: Session, skip: float = 0.0) -> Evaluation:

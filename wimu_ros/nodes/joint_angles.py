@@ -13,7 +13,7 @@ Mounting alignment (``exact`` and ``isb``; wimu_ros.core.mounting): each
 sensor's constant rotation off its segment, from a held reference posture
 (``reference_posture_deg``, the exact angles of the pose, default all zero:
 arm hanging at the side, elbow straight). It is read from ``mounting_file`` at
-start, captured over ``reference_window`` [t0, t1] s after the first output
+start, captured over ``reference_window`` [t0, t1) s after the first output
 (the rest at the start of a session), or captured on request from the last
 ``reference_duration`` s by the ``~/capture_reference`` service
 (std_srvs/Trigger; ``~/clear_mounting`` removes it). A capture is saved to
@@ -22,6 +22,7 @@ The maths is wimu_ros.core.arm; this node only subscribes and publishes.
 """
 from __future__ import annotations
 
+import math
 from collections import deque
 from pathlib import Path
 
@@ -64,10 +65,10 @@ PARAMS = [
     Param('reference_heading_deg', 0.0, 'direction the subject faces during the capture (deg CCW from '
           'magnetic north)', check=lambda v: np.isfinite(float(v)), allowed='a finite number'),
     Param('reference_estimate_heading', False, 'estimate the heading from the sensors instead'),
-    Param('reference_window', [0.0, 0.0], 'capture the posture over [t0, t1] s after the first output '
+    Param('reference_window', [0.0, 0.0], 'capture the posture over [t0, t1) s after the first output '
           '([0, 0]: no capture at start)',
-          check=lambda v: len(v) == 2 and (list(v) == [0.0, 0.0] or 0.0 <= float(v[0]) < float(v[1])),
-          allowed='[t0, t1] with 0 <= t0 < t1, or [0.0, 0.0]'),
+          check=lambda v: len(v) == 2 and (list(v) == [0.0, 0.0] or 0.0 <= float(v[0]) < float(v[1]) < math.inf),
+          allowed='[t0, t1] with 0 <= t0 < t1 (finite), or [0.0, 0.0]'),
     Param('reference_duration', 1.0, 'seconds of samples the ~/capture_reference service uses',
           check=lambda v: 0.0 < float(v) <= 60.0, allowed='0 < s <= 60'),
     Param('reference_max_motion_deg', core_mounting.MAX_MOTION_DEG,
@@ -135,7 +136,7 @@ class JointAnglesNode(Node):
             return response
         try:
             m = self.recent.capture(self.posture, self.max_motion_deg, self.sensor_names)
-        except core_mounting.MountingError as exc:
+        except ValueError as exc:  # MountingError, or numpy's on degenerate input: a reply, not a crash
             response.success, response.message = False, str(exc)
             self.get_logger().warning(f'capture refused: {exc}')
             return response
@@ -172,7 +173,8 @@ class JointAnglesNode(Node):
 
     def on_imu(self, role: str, msg: Imu) -> None:
         o = msg.orientation
-        if msg.orientation_covariance[0] == -1.0 or not (o.x or o.y or o.z or o.w):
+        if msg.orientation_covariance[0] == -1.0 or not (o.x or o.y or o.z or o.w) \
+                or not math.isfinite(o.x + o.y + o.z + o.w):
             return  # no orientation in this sample
         R = np.array(core_orientation.quat_to_matrix9(o.x, o.y, o.z, o.w)).reshape(3, 3)
         self.on_sample(role, msg.header.stamp, R)
@@ -213,7 +215,8 @@ class JointAnglesNode(Node):
                 if isinstance(event, core_mounting.Mounting):
                     self._use(event)
                 elif event is not None:
-                    self.get_logger().error(f'{event}; joint angles go on without alignment')
+                    kept = 'none' if self.alignment.mounting is None else self.alignment.mounting.describe()
+                    self.get_logger().error(f'{event}; the mounting in use stays: {kept}')
         angles = arm.angles_for(self.definition, up, fo, self.side)
         msg = JointState()
         msg.header.stamp = stamp

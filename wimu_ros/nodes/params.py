@@ -46,23 +46,50 @@ def positive(v) -> bool:
     return float(v) > 0
 
 
+def _floating(default: Any) -> bool:
+    """A float parameter, or a list of floats: whole numbers are accepted for it too."""
+    if isinstance(default, float):
+        return True
+    return isinstance(default, list) and bool(default) and all(isinstance(x, float) for x in default)
+
+
+def _number(x: Any) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+def _to_float(p: Param, value: Any) -> Any:
+    """``value`` of a float (list) parameter as float(s): 90 -> 90.0, [2, 4] -> [2.0, 4.0]."""
+    if isinstance(p.default, float):
+        if _number(value):
+            return float(value)
+    elif not isinstance(value, (str, bytes)) and hasattr(value, '__len__') and all(_number(x) for x in value):
+        return [float(x) for x in value]
+    raise ParameterValueError(f"parameter '{p.name}' has the wrong type: expected "
+                              f"{'a number' if isinstance(p.default, float) else 'a list of numbers'} "
+                              f"like {p.default!r}, got {value!r}")
+
+
 def declare_all(node, params: Sequence[Param]) -> dict[str, Any]:
     """Declare ``params`` on ``node``, read and validate them; return name -> value.
 
     Raises ParameterValueError (message names the parameter) on a bad value,
     including a value of the wrong type given on the command line or in a file.
+    Float parameters (and float lists) also take whole numbers (``rate_hz:=100``).
     """
     from rclpy.exceptions import InvalidParameterTypeException, ParameterException
 
     values = {}
     for p in params:
+        floating = _floating(p.default)
         try:
-            node.declare_parameter(p.name, p.default, ParameterDescriptor(description=p.description))
+            node.declare_parameter(p.name, p.default, ParameterDescriptor(description=p.description,
+                                                                          dynamic_typing=floating))
         except (InvalidParameterTypeException, ParameterException) as exc:
             raise ParameterValueError(
                 f"parameter '{p.name}' has the wrong type: expected "
                 f"{type(p.default).__name__} like {p.default!r} ({exc})") from None
-        values[p.name] = p.validate(node.get_parameter(p.name).value)
+        value = node.get_parameter(p.name).value
+        values[p.name] = p.validate(_to_float(p, value) if floating else value)
     return values
 
 
