@@ -44,9 +44,13 @@ wimu_orientation:
     history_size: 5
     # Theta: magnetic inclination used by the paper's yaw equation (deg)
     magnetic_inclination_deg: 41.0
-    # settings of the fused method: default (tuned for arm motion), vqf (the vqf
-    # package's own defaults), shimmer (default, gyro sampled at the instant)
-    fused_preset: default
+    # settings of the fused method (VQF):
+    #   shimmer: tuned for arm motion, gyro sampled at the instant, as the Shimmer2r's
+    #            analog gyro (WIMU sensors, the simulator)
+    #   default: the same for a gyro whose reading is the mean rate over each interval
+    #            (most digital IMUs, e.g. read through `prefixes`)
+    #   vqf:     the vqf package's own defaults
+    fused_preset: shimmer
     # read these namespaces instead of /wimu/<name> (any REP 145 IMU), e.g. ["/imu"]
     prefixes: [""]
 

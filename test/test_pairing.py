@@ -59,5 +59,6 @@ def test_dt_rule():
     dt = DtRule(20.0)
     assert dt(10.0) == 0.05          # first sample: nominal
     assert abs(dt(10.04) - 0.04) < 1e-12
-    assert dt(10.04) == 0.05         # no advance: nominal
+    assert dt(10.04) == 0.0          # no advance: the sample before counted the time
+    assert dt(10.03) == 0.0          # back: nothing, and the clock stays at 10.04
     assert abs(dt(10.2) - 0.16) < 1e-12

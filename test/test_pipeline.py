@@ -174,3 +174,33 @@ def test_alignment_errors_name_the_problem(gyro_session):
         run_core_pipeline(gyro_session, 'fused', alignment=start_alignment(gyro_session, 0.0, 2.0))
     with pytest.raises(ValueError, match="unknown parameter 'rest'"):
         run_core_pipeline(gyro_session, 'fused', method_params={'rest': 1.0})
+
+
+def test_a_stalled_link_does_not_turn_the_fused_orientation_too_far():
+    """Receive stamps: frames held up 68 ms arrive in one read with one stamp. The
+    first spans the stall, the rest get dt 0; each getting a full period (the old
+    rule) turned the forearm 11 deg too far on the fast flexion sweep at 100 Hz."""
+    from wimu_ros.core.calibration import shimmer_default
+    from wimu_ros.core.driver_core import DriverCore
+    from wimu_ros.core.layout import PacketDecoder
+
+    s = simulate_session('flexion', 12.0, 100.0, gyro=True, seed=1, speed='fast')
+
+    def readings(stall_at):
+        core = DriverCore(PacketDecoder.from_config(), {1: 'upper_arm', 2: 'forearm'}, 100.0,
+                          calibrations=lambda nid: shimmer_default('6g', node_id=nid), stamp_source='receive')
+        out = []
+        for t, data in s.frames_bytes():
+            late = stall_at is not None and stall_at <= t < stall_at + 0.068
+            out += core.feed(data, (stall_at + 0.069 if late else t + 0.001))
+        return out
+
+    flexion = {}
+    for name, stall in (('steady', None), ('stalled', 6.0)):
+        r = readings(stall)
+        if stall is not None:
+            stamps = [x.stamp for x in r if x.sensor == 'forearm' and stall <= x.stamp < stall + 0.07]
+            assert len(stamps) == 7 and len(set(stamps)) == 1  # 6.00 .. 6.06 s, all stamped 6.069 s
+        ev = evaluate_session(run_core_pipeline(r, 'fused', rate_hz=100.0, max_skew=0.005), s, skip=3.0)
+        flexion[name] = np.degrees(ev.dofs[3].stats.rmse)
+    assert flexion['steady'] < 1.0 and flexion['stalled'] < flexion['steady'] + 0.5, flexion

@@ -61,7 +61,7 @@ class ProcessOptions:
     """Parameters, with the live nodes' defaults."""
 
     method: str = 'ecompass'
-    fused_preset: str = 'default'
+    fused_preset: str = core_orientation.NODE_FUSED_PRESET
     max_skew: float = 0.0
     """As the joint_angles node's max_skew: 0 = every update; > 0 = only when the two
     sensors' samples are at most this many seconds apart."""

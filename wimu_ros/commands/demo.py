@@ -58,6 +58,10 @@ def node_cmd(module: str, params: dict) -> list[str]:
     return cmd
 
 
+FAST_START_REST = 6.0
+"""s the simulated arm rests before the fast protocols (the simulator's default is 3 s)."""
+
+
 class Pipeline:
     """The four processes of the demo (and of the end-to-end tests)."""
 
@@ -73,7 +77,10 @@ class Pipeline:
             'simulator': ('wimu_ros.nodes.simulator', dict(
                 protocol=protocol, speed=speed, rate_hz=float(rate), side=side, seed=seed,
                 duration=float(duration), gyro=(method == 'fused'), port_file=str(self.port_file),
-                **({'time_scale': float(time_scale)} if time_scale != 1.0 else {}))),
+                **({'time_scale': float(time_scale)} if time_scale != 1.0 else {}),
+                # fast: the arm holds still while the driver opens the pty and DDS connects;
+                # the samples held in the pty meanwhile arrive as one burst, harmless at rest
+                **({'start_rest': FAST_START_REST} if speed == 'fast' else {}))),
             # the simulated fast protocols use the Shimmer2r's 6 g range (simulate_session)
             'driver': ('wimu_ros.nodes.driver', dict(source='serial', rate_hz=float(rate),
                                                      accel_range='6g' if speed == 'fast' else '1.5g')),
@@ -129,7 +136,9 @@ class Monitor:
     """Subscribes to /arm/joint_states and /reference/joint_states.
 
     Keeps the recent truth to interpolate it at each estimate's stamp, and
-    running error sums per DoF.
+    running error sums per DoF. An estimate waits until the truth has passed its
+    stamp (the two topics come from different processes and either may arrive
+    first); one older than the kept truth is left out.
     """
 
     def __init__(self, node):
@@ -137,8 +146,10 @@ class Monitor:
         self.truth = deque(maxlen=4000)
         self.est = deque(maxlen=100000)
         self.errors = []
-        node.create_subscription(JointState, '/reference/joint_states', self._on_ref, 100)
-        node.create_subscription(JointState, '/arm/joint_states', self._on_est, 100)
+        self.pending = deque()
+        # deep queues: a truth sample dropped in fast motion would show as error
+        node.create_subscription(JointState, '/reference/joint_states', self._on_ref, 2000)
+        node.create_subscription(JointState, '/arm/joint_states', self._on_est, 2000)
         self.names = None
 
     @staticmethod
@@ -147,22 +158,34 @@ class Monitor:
 
     def _on_ref(self, msg) -> None:
         self.truth.append((self._t(msg), np.array(msg.position[:5])))
+        self._match()
 
     def _on_est(self, msg) -> None:
         self.names = list(msg.name)
         t, est = self._t(msg), np.array(msg.position[:5])
         self.est.append((t, est))
-        ref = self.truth_at(t)
-        if ref is not None:
-            err = np.degrees(np.angle(np.exp(1j * (est - ref))))
-            self.errors.append(err)
+        self.pending.append((t, est))
+        self._match()
+
+    def _match(self) -> None:
+        """Errors of the waiting estimates that the truth now covers."""
+        while self.pending and self.truth and self.pending[0][0] <= self.truth[-1][0]:
+            t, est = self.pending.popleft()
+            ref = self.truth_at(t)
+            if ref is not None:
+                self.errors.append(np.degrees(np.angle(np.exp(1j * (est - ref)))))
 
     def truth_at(self, t: float):
+        """The truth interpolated at t (angles unwrapped between the two samples around
+        it), None outside the kept truth. Searched from the newest end, where t is."""
         if len(self.truth) < 2 or not (self.truth[0][0] <= t <= self.truth[-1][0]):
             return None
-        ts = np.array([x[0] for x in self.truth])
-        vals = np.array([x[1] for x in self.truth])
-        return np.array([np.interp(t, ts, np.unwrap(vals[:, k])) for k in range(5)])
+        i = len(self.truth) - 2
+        while i > 0 and self.truth[i][0] > t:
+            i -= 1
+        (t0, v0), (t1, v1) = self.truth[i], self.truth[i + 1]
+        w = 0.0 if t1 <= t0 else (t - t0) / (t1 - t0)
+        return v0 + w * np.angle(np.exp(1j * (v1 - v0)))
 
     def rmse(self, last: int | None = None) -> np.ndarray:
         e = np.array(self.errors[-last:] if last else self.errors)
@@ -194,8 +217,11 @@ def run(args) -> int:
 
     tty = sys.stdout.isatty() and not args.plain
     with tempfile.TemporaryDirectory(prefix='wimu-demo-') as tmp:
+        # the simulated sensors sample together: join the two samples of each instant
+        # (max_skew half a period), as labs with synchronised sensors should
         pipe = Pipeline(env, Path(tmp), method=args.method, protocol=args.protocol,
-                        speed=args.speed, rate=args.rate, side=args.side)
+                        speed=args.speed, rate=args.rate, side=args.side,
+                        extra_params={'joint_angles': {'max_skew': 0.5 / args.rate}})
         print(f'starting simulator, driver, orientation, joint_angles '
               f'(ROS_DOMAIN_ID={env["ROS_DOMAIN_ID"]}, discovery {env["ROS_AUTOMATIC_DISCOVERY_RANGE"]})',
               flush=True)
@@ -212,8 +238,13 @@ def run(args) -> int:
             t0 = time.monotonic()
             next_draw = 0.0
             drawn = 0
+            executor = rclpy.executors.SingleThreadedExecutor()
+            executor.add_node(node)
             while not stop['now']:
-                rclpy.spin_once(node, timeout_sec=0.05)
+                # every message that is waiting (at 100 Hz, 200 a second), then the screen
+                busy_until = time.monotonic() + 0.05
+                while time.monotonic() < busy_until:
+                    executor.spin_once(timeout_sec=0.01)
                 now = time.monotonic() - t0
                 if args.duration and now >= args.duration:
                     break

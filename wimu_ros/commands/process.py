@@ -7,7 +7,7 @@ import sys
 
 def register(subparsers: argparse._SubParsersAction, name: str, help_text: str
              ) -> argparse.ArgumentParser:
-    from wimu_ros.core.orientation import FUSED_PRESETS, METHODS
+    from wimu_ros.core.orientation import FUSED_PRESETS, METHODS, NODE_FUSED_PRESET
 
     p = subparsers.add_parser(
         name, help=help_text, description=(
@@ -19,8 +19,9 @@ def register(subparsers: argparse._SubParsersAction, name: str, help_text: str
     p.add_argument('--method', choices=METHODS, default='ecompass', help='orientation method')
     p.add_argument('--max-skew', type=float, default=0.0, metavar='S',
                    help="as the joint_angles node's max_skew: join only samples at most S seconds apart")
-    p.add_argument('--fused-preset', choices=tuple(FUSED_PRESETS), default='default',
-                   help='settings of the fused method (as the orientation node\'s fused_preset)')
+    p.add_argument('--fused-preset', choices=tuple(FUSED_PRESETS), default=NODE_FUSED_PRESET,
+                   help='settings of the fused method, as the orientation node\'s fused_preset (default '
+                        f'{NODE_FUSED_PRESET}: the Shimmer2r\'s gyro; default for IMUs that average it)')
     p.add_argument('--history-size', type=int, default=5, metavar='N', help='samples averaged')
     p.add_argument('--inclination', type=float, default=41.0, metavar='DEG',
                    help='magnetic inclination (paper method)')

@@ -465,6 +465,10 @@ FUSED_PRESETS: dict[str, dict] = {
     'vqf': {},
     'shimmer': {**ARM_VQF_PARAMS, 'gyro_sampling': 'instant'},
 }
+NODE_FUSED_PRESET = 'shimmer'
+"""The preset the orientation node and ``wimu process`` use unless told: the WIMU's
+sensors are Shimmer2r, whose analog gyro is sampled at the instant. ``make_method``
+itself defaults to ``default`` (as for any IMU)."""
 """Named ``fused`` settings. ``default``: ARM_VQF_PARAMS, gyro samples taken as
 the mean rate over the interval before each (VQF's assumption; right for
 BROAD's IMU). ``vqf``: exactly the vqf package's defaults. ``shimmer``:
@@ -537,8 +541,11 @@ class FusedMethod:
     detection, gyro bias estimation and magnetic disturbance rejection on
     unless turned off); explicit keywords win over the preset.
 
-    Without a usable gyro sample (None, not finite, beyond MAX_GYRO, or
-    dt not > 0) the result is the
+    ``dt`` 0 (a sample stamped as the one before it: a burst of samples read
+    together after a stall, whose time the first of them already counted)
+    turns the filter by nothing; its accel and mag still correct it.
+    Without a usable gyro sample (None, not finite, beyond MAX_GYRO, dt not
+    finite or negative, or dt 0 before VQF has started) the result is the
     ``ecompass`` estimate with ``fallback`` True, and VQF is not updated.
     ``valid``: this sample's accel and mag were present and finite (VQF output)
     or the ecompass ``valid`` (fallback).
@@ -591,7 +598,7 @@ class FusedMethod:
         ec = self._ecompass
         a_mean, a_cnt = ec._acc.push(a if a_ok else None)
         m_mean, m_cnt = ec._mag.push(m if m_ok else None)
-        if not (_usable(g, MAX_GYRO) and math.isfinite(dt) and dt > 0):
+        if not (_usable(g, MAX_GYRO) and math.isfinite(dt) and (dt > 0 or (dt == 0 and self._vqf is not None))):
             res = ec._solve1(a_mean, a_cnt > 0, m_mean, m_cnt > 0)
             res.fallback = True
             return res
@@ -619,7 +626,10 @@ class FusedMethod:
         acc_ok = _finite_rows(acc, n)
         mag_ok = _finite_rows(mg, n)
         out = self._ecompass.batch(acc, mg, None, dts)
-        use = _finite_rows(gy, n, MAX_GYRO) & np.isfinite(dts) & (dts > 0)
+        use = _finite_rows(gy, n, MAX_GYRO) & np.isfinite(dts) & (dts >= 0)
+        if self._vqf is None:  # dt 0 cannot start VQF: rows before the first dt > 0 fall back
+            started = np.flatnonzero(use & (dts > 0))
+            use[:started[0] if started.size else n] = False
         fallback = ~use
         if np.any(use):
             f = self._filter(float(dts[use][0]))

@@ -39,7 +39,7 @@ from .driver_core import DriverCore, Reading
 from .evaluate import Evaluation, evaluate_joints
 from .layout import PacketDecoder
 from .mounting import Alignment, MountingError
-from .orientation import METHODS, make_method
+from .orientation import METHODS, NODE_FUSED_PRESET, make_method
 from .pairing import DtRule
 from .simulate import Session
 
@@ -143,13 +143,15 @@ def orient_sensor(readings: Sequence[Reading], index: np.ndarray, method: str, r
                   method_params: Optional[Mapping[str, Any]] = None) -> SensorTrack:
     """One sensor's samples (in order) through a fresh orientation method, dt by ``DtRule``.
 
-    ``method_params``: extra keywords of ``orientation.make_method`` (e.g. ``{'preset': 'arm'}``).
+    ``method_params``: extra keywords of ``orientation.make_method`` (e.g. ``{'preset': 'vqf'}``;
+    None: the orientation node's defaults, ``fused`` with NODE_FUSED_PRESET).
     """
     stamps = np.array([header_stamp(r.stamp) for r in readings], dtype=float)
     rule = DtRule(rate_hz)
     dt = np.array([rule(s) for s in stamps], dtype=float)
     est = make_method(method, history_size=history_size, magnetic_inclination_deg=magnetic_inclination_deg,
-                      **dict(method_params or {}))
+                      **(dict(method_params) if method_params is not None
+                         else {'preset': NODE_FUSED_PRESET} if method == 'fused' else {}))
     accel = _rows(readings, 'accel')
     if accel is None:
         accel = np.full((len(readings), 3), np.nan)

@@ -10,6 +10,7 @@ import time
 from typing import Callable, Sequence
 
 from wimu_ros.core import simulate
+from wimu_ros.links.prefetch import prefetched
 
 
 class SimLink:
@@ -38,7 +39,7 @@ class SimLink:
 
     def _run(self) -> None:
         start = time.monotonic()
-        for session in self.sessions:
+        for session in prefetched(self.sessions, name='wimu-sim-chunks'):
             for t, data, _truth in session.ticks():
                 delay = start + t - time.monotonic()
                 if delay > 0 and self._stop.wait(delay):

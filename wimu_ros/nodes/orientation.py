@@ -40,7 +40,8 @@ PARAMS = [
           check=lambda v: -90.0 <= float(v) <= 90.0, allowed='-90.0 .. 90.0'),
     Param('rate_hz', 20.0, 'nominal sample rate (dt of the first sample)', check=positive,
           allowed='> 0'),
-    Param('fused_preset', 'default', 'settings of the fused method (VQF)',
+    Param('fused_preset', core_orientation.NODE_FUSED_PRESET, 'settings of the fused method (VQF): shimmer for '
+          'the Shimmer2r (gyro sampled at the instant), default for an IMU whose gyro is averaged over each interval',
           choices=tuple(core_orientation.FUSED_PRESETS)),
 ]
 

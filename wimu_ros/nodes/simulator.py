@@ -18,6 +18,7 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 
 from wimu_ros.core import simulate
+from wimu_ros.links.prefetch import prefetched
 from wimu_ros.links.pty_sim import PtySimulator
 from wimu_ros.nodes.params import Param, declare_all, positive
 
@@ -75,7 +76,8 @@ class SimulatorNode(Node):
         if float(cfg['start_rest']) >= 0.0:
             kwargs['start_rest'] = float(cfg['start_rest'])
         if cfg['duration'] == 0:
-            sessions = simulate.stream_sessions(cfg['protocol'], **kwargs)
+            # the next chunk is computed while this one is written, so the stream never stalls
+            sessions = prefetched(simulate.stream_sessions(cfg['protocol'], **kwargs), name='sim-chunks')
         else:
             sessions = iter([simulate.simulate_session(cfg['protocol'], float(cfg['duration']), **kwargs)])
         for session in sessions:
