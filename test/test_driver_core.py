@@ -84,6 +84,20 @@ def test_receive_stamps_for_multi_sample_packets():
     assert core.health[1].samples == 7 and core.health[1].packets == 1
 
 
+def test_receive_stamps_of_a_burst_stay_apart_per_sensor():
+    """Frames held up by a stall and read together: each sensor's stamps stay strictly
+    increasing (1 us apart), so imu and mag of one sample still pair by stamp; the clock
+    set far back starts them again."""
+    core = DriverCore(WIMU, SENSORS, 20.0)
+    burst = core.feed(frames(1, [1, 2, 3]) + frames(2, [1, 2]), 7.0)
+    by = {name: [r.stamp for r in burst if r.sensor == name] for name in ('upper_arm', 'forearm')}
+    assert by['upper_arm'] == pytest.approx([7.0, 7.000001, 7.000002], abs=1e-9)
+    assert by['forearm'] == pytest.approx([7.0, 7.000001], abs=1e-9)
+    assert [r.stamp for r in core.feed(frames(1, [4]), 7.05)] == [7.05]
+    assert [r.stamp for r in core.feed(frames(1, [5]), 7.0)] == pytest.approx([7.050001])  # a little back
+    assert [r.stamp for r in core.feed(frames(1, [6]), 3.0)] == [3.0]  # far back: started again
+
+
 def test_packet_stamps_monotonic_no_jitter_reanchor_after_gap():
     core = DriverCore(WIMU, SENSORS, 20.0, stamp_source='packet')
     rng = np.random.default_rng(1)

@@ -62,3 +62,5 @@ def test_dt_rule():
     assert dt(10.04) == 0.0          # no advance: the sample before counted the time
     assert dt(10.03) == 0.0          # back: nothing, and the clock stays at 10.04
     assert abs(dt(10.2) - 0.16) < 1e-12
+    assert dt(1.0) == 0.05           # far back (a replay, the clock set back): starts again
+    assert abs(dt(1.05) - 0.05) < 1e-12

@@ -8,7 +8,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from wimu_ros.core import arm
-from wimu_ros.core.orientation import make_method
+from wimu_ros.core.orientation import NODE_FUSED_PRESET, make_method
 from wimu_ros.core.pairing import DtRule
 from wimu_ros.core.mounting import Alignment, Posture, PostureWindow
 from wimu_ros.core.pipeline import (JointSeries, PipelineError, evaluate_session, header_stamp, orient_sensor,
@@ -22,7 +22,10 @@ def gyro_session():
 
 
 def node_rule(readings, method: str, rate_hz: float, definition: str, **params):
-    """The orientation and joint_angles nodes' callbacks, one sample at a time."""
+    """The orientation and joint_angles nodes' callbacks, one sample at a time (the
+    orientation node's fused preset unless ``params`` names one)."""
+    if method == 'fused':
+        params = {'preset': NODE_FUSED_PRESET, **params}
     methods = {name: make_method(method, **params) for name in ('upper_arm', 'forearm')}
     dts = {name: DtRule(rate_hz) for name in methods}
     latest = {'upper_arm': None, 'forearm': None}
@@ -200,7 +203,9 @@ def test_a_stalled_link_does_not_turn_the_fused_orientation_too_far():
         r = readings(stall)
         if stall is not None:
             stamps = [x.stamp for x in r if x.sensor == 'forearm' and stall <= x.stamp < stall + 0.07]
-            assert len(stamps) == 7 and len(set(stamps)) == 1  # 6.00 .. 6.06 s, all stamped 6.069 s
+            # 6.00 .. 6.06 s, read at 6.069 s: stamped 1 us apart from there
+            np.testing.assert_allclose(np.diff(stamps), 1e-6, atol=1e-9)
+            assert len(stamps) == 7 and stamps[0] == pytest.approx(6.069)
         ev = evaluate_session(run_core_pipeline(r, 'fused', rate_hz=100.0, max_skew=0.005), s, skip=3.0)
         flexion[name] = np.degrees(ev.dofs[3].stats.rmse)
     assert flexion['steady'] < 1.0 and flexion['stalled'] < flexion['steady'] + 0.5, flexion

@@ -146,7 +146,8 @@ class Monitor:
         self.truth = deque(maxlen=4000)
         self.est = deque(maxlen=100000)
         self.errors = []
-        self.pending = deque()
+        self.pending = deque(maxlen=10000)
+        self.shown = None  # the newest estimate with its truth: (t, est, ref)
         # deep queues: a truth sample dropped in fast motion would show as error
         node.create_subscription(JointState, '/reference/joint_states', self._on_ref, 2000)
         node.create_subscription(JointState, '/arm/joint_states', self._on_est, 2000)
@@ -174,6 +175,7 @@ class Monitor:
             ref = self.truth_at(t)
             if ref is not None:
                 self.errors.append(np.degrees(np.angle(np.exp(1j * (est - ref)))))
+                self.shown = (t, est, ref)
 
     def truth_at(self, t: float):
         """The truth interpolated at t (angles unwrapped between the two samples around
@@ -199,7 +201,9 @@ def render(mon: Monitor, elapsed: float, method: str) -> list[str]:
     if not mon.est:
         return lines + ['waiting for /arm/joint_states ...']
     t, est = mon.est[-1]
-    ref = mon.truth_at(t)
+    ref = None
+    if mon.shown is not None:
+        t, est, ref = mon.shown  # the newest estimate whose truth has come
     rmse = mon.rmse()
     for k in range(5):
         name = mon.names[k] if mon.names else PAPER_NAMES[k]
@@ -229,6 +233,9 @@ def run(args) -> int:
         rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
         node = rclpy.create_node('wimu_demo_monitor')
         mon = Monitor(node)
+        from rclpy.executors import SingleThreadedExecutor
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
         stop = {'now': False}
         signal.signal(signal.SIGTERM, lambda *_: stop.update(now=True))
         code = 0
@@ -238,8 +245,6 @@ def run(args) -> int:
             t0 = time.monotonic()
             next_draw = 0.0
             drawn = 0
-            executor = rclpy.executors.SingleThreadedExecutor()
-            executor.add_node(node)
             while not stop['now']:
                 # every message that is waiting (at 100 Hz, 200 a second), then the screen
                 busy_until = time.monotonic() + 0.05
@@ -271,6 +276,7 @@ def run(args) -> int:
             pass
         finally:
             pipe.stop()
+            executor.shutdown()
             node.destroy_node()
             if rclpy.ok():
                 rclpy.shutdown()

@@ -106,6 +106,12 @@ class _PacketClock:
         return predicted
 
 
+RECEIVE_STEP = 1e-6
+"""s between receive stamps of one sensor's samples that arrive in one read."""
+RECEIVE_RESTART = 0.5
+"""s: a receive time this far before the sensor's last stamp starts its stamps again."""
+
+
 class DriverCore:
     """Bytes or packets in, calibrated and stamped ``Reading`` objects out."""
 
@@ -139,6 +145,7 @@ class DriverCore:
                                                 for nid, name in self.sensors.items()}
         self._cal_cache: dict[int, Any] = {}
         self._clocks: dict[int, _PacketClock] = {}
+        self._last_rx: dict[int, float] = {}  # receive stamps: the last one per node id
         self._warned: set[str] = set()
 
     # ------------------------------------------------------------------ input
@@ -247,7 +254,14 @@ class DriverCore:
                 clock = self._clocks[pkt.src] = _PacketClock(self.rate_hz, self.max_skew)
             t0 = clock.first_stamp(samples[0].packet_number, n, rx_time)
         else:
+            # one read can hold several frames of a sensor (a burst after a stall): stamps
+            # stay strictly increasing per sensor, 1 us apart, so imu and mag still pair by
+            # stamp and the burst's samples are not taken for one another
             t0 = rx_time - (n - 1) / self.rate_hz
+            last = self._last_rx.get(pkt.src, -np.inf)
+            if t0 > last - RECEIVE_RESTART:  # (far back: the host clock was set back; start again)
+                t0 = max(t0, last + RECEIVE_STEP)
+            self._last_rx[pkt.src] = t0 + (n - 1) / self.rate_hz
         cal = self._calibration(pkt.src)
         accel = self._convert(cal.accel_si, [s.accel for s in samples])
         mag = self._convert(cal.mag_si, [s.mag for s in samples])

@@ -465,15 +465,16 @@ FUSED_PRESETS: dict[str, dict] = {
     'vqf': {},
     'shimmer': {**ARM_VQF_PARAMS, 'gyro_sampling': 'instant'},
 }
-NODE_FUSED_PRESET = 'shimmer'
-"""The preset the orientation node and ``wimu process`` use unless told: the WIMU's
-sensors are Shimmer2r, whose analog gyro is sampled at the instant. ``make_method``
-itself defaults to ``default`` (as for any IMU)."""
 """Named ``fused`` settings. ``default``: ARM_VQF_PARAMS, gyro samples taken as
 the mean rate over the interval before each (VQF's assumption; right for
 BROAD's IMU). ``vqf``: exactly the vqf package's defaults. ``shimmer``:
 ``default`` for a gyro sampled at the instant (the Shimmer2r's analog gyro read
 by the ADC, and the simulator's): the trapezoid rule of ``FusedMethod``."""
+
+NODE_FUSED_PRESET = 'shimmer'
+"""The preset the orientation node and ``wimu process`` use unless told: the WIMU's
+sensors are Shimmer2r, whose analog gyro is sampled at the instant. ``make_method``
+itself defaults to ``default`` (as for any IMU)."""
 
 
 def _checked(params: dict) -> dict:
@@ -543,7 +544,8 @@ class FusedMethod:
 
     ``dt`` 0 (a sample stamped as the one before it: a burst of samples read
     together after a stall, whose time the first of them already counted)
-    turns the filter by nothing; its accel and mag still correct it.
+    turns the filter by nothing; its accel and mag still correct it (VQF sees a
+    zero rate for it, which its rest detection and bias estimate take in too).
     Without a usable gyro sample (None, not finite, beyond MAX_GYRO, dt not
     finite or negative, or dt 0 before VQF has started) the result is the
     ``ecompass`` estimate with ``fallback`` True, and VQF is not updated.

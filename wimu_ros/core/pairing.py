@@ -95,19 +95,22 @@ class DtRule:
     with one stamp, and the first of them already counted the time since the
     sample before (giving each 1/rate_hz instead over-counted the time, and the
     gyro integration turned the orientation too far: 11 deg of elbow flexion
-    RMSE after one 68 ms stall at 100 Hz in fast motion). The offline
-    processor applies the same rule.
+    RMSE after one 68 ms stall at 100 Hz in fast motion). A stamp more than
+    ``restart`` s back (the clock set back, a bag replayed again) starts the
+    clock again with 1/rate_hz. The offline processor applies the same rule.
     """
 
     def __init__(self, rate_hz: float):
         self.nominal = 1.0 / float(rate_hz)
+        self.restart = max(0.5, 10.0 * self.nominal)
+        """s: a stamp further back than this starts the clock again (dt nominal)."""
         self._last: Optional[float] = None
 
     def __call__(self, stamp: float) -> float:
         last, self._last = self._last, stamp
-        if last is None:
-            return self.nominal
+        if last is None or stamp < last - self.restart:
+            return self.nominal  # first sample, or the stamps started again (clock set back, a replay)
         if stamp <= last:
-            self._last = last  # a stamp that goes back does not move the clock back
+            self._last = last  # a stamp a little back does not move the clock back
             return 0.0
         return stamp - last

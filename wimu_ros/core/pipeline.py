@@ -144,14 +144,14 @@ def orient_sensor(readings: Sequence[Reading], index: np.ndarray, method: str, r
     """One sensor's samples (in order) through a fresh orientation method, dt by ``DtRule``.
 
     ``method_params``: extra keywords of ``orientation.make_method`` (e.g. ``{'preset': 'vqf'}``;
-    None: the orientation node's defaults, ``fused`` with NODE_FUSED_PRESET).
+    ``fused`` uses NODE_FUSED_PRESET, as the node, unless a ``preset`` is given).
     """
     stamps = np.array([header_stamp(r.stamp) for r in readings], dtype=float)
     rule = DtRule(rate_hz)
     dt = np.array([rule(s) for s in stamps], dtype=float)
     est = make_method(method, history_size=history_size, magnetic_inclination_deg=magnetic_inclination_deg,
-                      **(dict(method_params) if method_params is not None
-                         else {'preset': NODE_FUSED_PRESET} if method == 'fused' else {}))
+                      **({'preset': NODE_FUSED_PRESET, **dict(method_params or {})} if method == 'fused'
+                         else dict(method_params or {})))
     accel = _rows(readings, 'accel')
     if accel is None:
         accel = np.full((len(readings), 3), np.nan)

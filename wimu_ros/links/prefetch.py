@@ -22,20 +22,24 @@ def prefetched(items: Iterable[T], depth: int = 1, name: str = 'prefetch') -> It
     q: queue.Queue = queue.Queue(maxsize=max(1, int(depth)))
     stop = threading.Event()
 
+    def put(entry: tuple) -> bool:
+        """Wait for room, or give up once the consumer has stopped."""
+        while not stop.is_set():
+            try:
+                q.put(entry, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
     def produce() -> None:
         try:
             for item in items:
-                while not stop.is_set():
-                    try:
-                        q.put((item, None), timeout=0.1)
-                        break
-                    except queue.Full:
-                        continue
-                if stop.is_set():
+                if not put((item, None)):
                     return
-            q.put((_END, None))
+            put((_END, None))
         except BaseException as exc:  # handed to the consumer
-            q.put((_END, exc))
+            put((_END, exc))
 
     worker = threading.Thread(target=produce, name=name, daemon=True)
     worker.start()
