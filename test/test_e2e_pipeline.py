@@ -136,7 +136,8 @@ def test_fused_fast_100hz_live_with_start_posture_alignment(tmp_path, ros_env):
     assert captured, log[-2000:]
     off_u, off_f, samples, motion_u, motion_f = (float(v) for v in captured.groups())
     # the simulated sensors are mounted 1 deg off; 2 s at 100 Hz (a few lost to a busy machine)
-    assert 0.8 < off_u < 1.2 and 0.8 < off_f < 1.2 and samples >= 190 and max(motion_u, motion_f) < 0.3, log
+    # (the orientation filters may still be settling their heading then: a few tenths of a degree)
+    assert 0.5 < off_u < 1.5 and 0.5 < off_f < 1.5 and samples >= 190 and max(motion_u, motion_f) < 0.3, log
     assert f'saved to {mfile}' in log and mfile.is_file()
     names, est_s = series(est)
     _, ref_s = series(ref)
