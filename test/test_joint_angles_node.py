@@ -96,12 +96,18 @@ class Harness:
         return [np.array(m.position) for m in self.out[first:]]
 
     def call(self, name: str):
-        future = self.clients[name].call_async(self.Trigger.Request())
-        deadline = time.monotonic() + 15
-        while not future.done() and time.monotonic() < deadline:
-            self.rclpy.spin_once(self.node, timeout_sec=0.05)
-        assert future.done(), self.log()
-        return future.result()
+        """The service's reply. Asked again (both services are idempotent) when none comes:
+        Fast DDS may drop a reply sent before the client's reply reader is matched
+        ("failed to send response (timeout)"), although service_is_ready() was true."""
+        for _ in range(3):
+            future = self.clients[name].call_async(self.Trigger.Request())
+            deadline = time.monotonic() + 5
+            while not future.done() and time.monotonic() < deadline:
+                self.rclpy.spin_once(self.node, timeout_sec=0.05)
+            if future.done():
+                return future.result()
+            self.clients[name].remove_pending_request(future)
+        raise AssertionError(f'no reply from {name} in 3 tries:\n{self.log()}')
 
 
 @pytest.fixture
