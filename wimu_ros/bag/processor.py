@@ -105,16 +105,10 @@ class ProcessOptions:
             raise ValueError('save_mounting needs a reference window to capture the mounting from')
         if not self.mounting_file and self.reference_window is None:
             return None
-        if self.resolved_definition() == 'paper':
-            raise ValueError('mounting alignment needs the exact or isb definition, not paper')
-        names = (self.shoulder_sensor, self.elbow_sensor)
-        mounting = core_mounting.load(self.mounting_file, names) if self.mounting_file else None
-        window = None
-        if self.reference_window is not None:
-            posture = core_mounting.Posture.from_degrees(self.reference_posture_deg, self.reference_heading_deg)
-            window = core_mounting.PostureWindow(posture, *(float(v) for v in self.reference_window),
-                                                 self.reference_max_motion_deg, names)
-        return core_mounting.Alignment(mounting, window)
+        return core_mounting.make_alignment(
+            self.resolved_definition(), (self.shoulder_sensor, self.elbow_sensor),
+            core_mounting.Posture.from_degrees(self.reference_posture_deg, self.reference_heading_deg),
+            self.reference_max_motion_deg, self.reference_window, self.mounting_file)
 
 
 @dataclass
@@ -398,9 +392,8 @@ def process(inp: str | Path, out: str | Path, opts: ProcessOptions | None = None
             report.notes.append(f'mounting saved to {opts.save_mounting}')
     progress.finish(summary(report, out))
     problem = str(merger.errors[0]) if merger.errors else None
-    if problem is None and opts.reference_window is not None and len(roles) == 2 and not merger.captured:
-        t0, t1 = opts.reference_window
-        problem = f'reference window [{t0:g}, {t1:g}) s: the joint outputs end before it does, no mounting captured'
+    if problem is None and merger.alignment is not None and len(roles) == 2:
+        problem = merger.alignment.unfinished()
     if problem:
         raise AlignmentError(f'{inp}: {problem}; {out} is complete but its joint angles are not aligned '
                              '(as the live node would publish them)')

@@ -226,6 +226,11 @@ class PostureWindow:
             raise MountingError(f'reference window: expected 0 <= t0 < t1 (s), got [{self.t0}, {self.t1}]')
         check_settings(self.posture, self.max_motion_deg)
 
+    @property
+    def label(self) -> str:
+        """How messages name this window."""
+        return f'reference window [{self.t0:g}, {self.t1:g}) s'
+
     def feed(self, t: np.ndarray, R_upper: np.ndarray, R_forearm: np.ndarray
              ) -> tuple[Optional[int], Optional[Mounting]]:
         """Samples (m,) s with rotations (m, 3, 3), in stamp order, in any chunks.
@@ -259,8 +264,8 @@ class PostureWindow:
         self._upper, self._forearm = [], []
         try:
             return int(after[0]), estimate(Ru, Rf, self.posture, self.max_motion_deg, self.names)
-        except MountingError as exc:
-            raise MountingError(f'reference window [{self.t0:g}, {self.t1:g}) s: {exc}') from None
+        except ValueError as exc:  # MountingError, or numpy's LinAlgError on degenerate input
+            raise MountingError(f'{self.label}: {exc}') from None
 
 
 class Alignment:
@@ -273,30 +278,66 @@ class Alignment:
 
     @property
     def active(self) -> bool:
-        return self.mounting is not None or (self.window is not None and not self.window.done)
+        return self.mounting is not None or self.waiting
+
+    @property
+    def waiting(self) -> bool:
+        """A window is still collecting its samples."""
+        return self.window is not None and not self.window.done
+
+    def use(self, mounting: Optional[Mounting]) -> None:
+        """Make ``mounting`` (None: none) the one in use; a window still collecting is dropped."""
+        self.mounting = mounting
+        if self.window is not None:
+            self.window.done = True
+
+    def unfinished(self) -> Optional[str]:
+        """At the end of the samples: why the window captured nothing (None: it did, or none)."""
+        if not self.waiting:
+            return None
+        return f'{self.window.label}: the joint outputs end before it does, no mounting captured'
 
     def apply(self, t: np.ndarray, R_upper: np.ndarray, R_forearm: np.ndarray
               ) -> tuple[np.ndarray, np.ndarray, Optional[Mounting | MountingError]]:
         """Segment rotations for samples (m,) s with sensor rotations (m, 3, 3), and what
         happened in this call: the mounting the window captured, the MountingError of a
         failed capture (the samples go on with the previous mounting), or None."""
-        Ru = np.array(R_upper, dtype=float).reshape(-1, 3, 3)
-        Rf = np.array(R_forearm, dtype=float).reshape(-1, 3, 3)
+        sensor_u = np.asarray(R_upper, dtype=float).reshape(-1, 3, 3)
+        sensor_f = np.asarray(R_forearm, dtype=float).reshape(-1, 3, 3)
         k, event = None, None
-        if self.window is not None and not self.window.done:
+        if self.waiting:
             try:
-                k, event = self.window.feed(t, Ru, Rf)
-            except MountingError as exc:
+                k, event = self.window.feed(t, sensor_u, sensor_f)
+            except MountingError as exc:  # reported, never raised into a node
                 event = exc
-            except ValueError as exc:  # e.g. numpy's LinAlgError: reported, never raised into a node
-                event = MountingError(f'reference window [{self.window.t0:g}, {self.window.t1:g}) s: {exc}')
         if self.mounting is not None:
-            Ru, Rf = self.mounting.apply(Ru, Rf)
+            Ru, Rf = self.mounting.apply(sensor_u, sensor_f)
+        else:
+            Ru, Rf = sensor_u.copy(), sensor_f.copy()
         if isinstance(event, Mounting):
-            Ru[k:], Rf[k:] = event.apply(np.asarray(R_upper, dtype=float).reshape(-1, 3, 3)[k:],
-                                         np.asarray(R_forearm, dtype=float).reshape(-1, 3, 3)[k:])
+            Ru[k:], Rf[k:] = event.apply(sensor_u[k:], sensor_f[k:])
             self.mounting = event
         return Ru, Rf, event
+
+
+def make_alignment(definition: str, names: tuple[str, str], posture: Posture = Posture(),
+                   max_motion_deg: float = MAX_MOTION_DEG, window: Optional[tuple[float, float]] = None,
+                   mounting_file: Optional[str] = None, missing_file_ok: bool = False) -> Alignment:
+    """The alignment of the joint_angles node and ``wimu process`` from their settings:
+    the mounting in ``mounting_file`` (not there and ``missing_file_ok``: none yet) and
+    a capture over ``window`` (t0, t1) s after the first output (None: no capture).
+
+    MountingError for a bad file or window, or for alignment asked of the ``paper``
+    definition (its angles come from each sensor's own pitch, yaw and roll).
+    """
+    mounting = None
+    if mounting_file and not (missing_file_ok and not Path(mounting_file).exists()):
+        mounting = load(mounting_file, names)
+    win = None if window is None else PostureWindow(posture, float(window[0]), float(window[1]),
+                                                    max_motion_deg, tuple(names))
+    if definition == 'paper' and (mounting is not None or win is not None):
+        raise MountingError('mounting alignment needs the exact or isb definition, not paper')
+    return Alignment(mounting, win)
 
 
 class RecentPairs:

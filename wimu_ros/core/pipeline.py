@@ -253,9 +253,8 @@ def run_core_pipeline(source: Union[Session, Iterable[Reading]], method: str, ra
                                      history_size, magnetic_inclination_deg, method_params)
     series = combine_joints(tracks[shoulder_sensor], tracks[elbow_sensor], defn, len(readings),
                             shoulder_sensor, elbow_sensor, side, max_skew, alignment)
-    if alignment is not None and alignment.window is not None and not alignment.window.done:
-        raise PipelineError(f'reference window [{alignment.window.t0:g}, {alignment.window.t1:g}) s: the joint '
-                            'outputs end before it does, no mounting captured')
+    if alignment is not None and alignment.unfinished():
+        raise PipelineError(alignment.unfinished())
     return series
 
 

@@ -27,6 +27,7 @@ from collections import deque
 from pathlib import Path
 
 import numpy as np
+from builtin_interfaces.msg import Time
 from geometry_msgs.msg import Vector3Stamped
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -108,23 +109,21 @@ class JointAnglesNode(Node):
         heading = None if cfg['reference_estimate_heading'] else float(cfg['reference_heading_deg'])
         self.posture = core_mounting.Posture.from_degrees(cfg['reference_posture_deg'], heading)
         self.max_motion_deg = float(cfg['reference_max_motion_deg'])
-        t0, t1 = (float(v) for v in cfg['reference_window'])
-        window = None if t1 == 0.0 else core_mounting.PostureWindow(self.posture, t0, t1, self.max_motion_deg,
-                                                                     self.sensor_names)
-        mounting = None
-        if self.mounting_file:
-            if Path(self.mounting_file).exists():
-                try:
-                    mounting = core_mounting.load(self.mounting_file, self.sensor_names)
-                except core_mounting.MountingError as exc:
-                    raise ParameterValueError(f"parameter 'mounting_file': {exc}") from None
-                self.get_logger().info(f'{self.mounting_file}: {mounting.describe()}')
-            else:
-                self.get_logger().info(f'{self.mounting_file} does not exist yet: a capture will write it')
-        if self.definition == 'paper' and (mounting is not None or window is not None):
+        window = tuple(cfg['reference_window']) if cfg['reference_window'][1] else None
+        file_there = bool(self.mounting_file) and Path(self.mounting_file).exists()
+        if self.definition == 'paper' and (file_there or window):
             raise ParameterValueError("mounting alignment ('mounting_file', 'reference_window') needs "
                                       "'definition' exact or isb; the paper definition uses the rpy topics")
-        self.alignment = core_mounting.Alignment(mounting, window)
+        try:
+            self.alignment = core_mounting.make_alignment(
+                self.definition, self.sensor_names, self.posture, self.max_motion_deg, window,
+                self.mounting_file, missing_file_ok=True)
+        except core_mounting.MountingError as exc:
+            raise ParameterValueError(f"parameter 'mounting_file': {exc}") from None
+        if self.alignment.mounting is not None:
+            self.get_logger().info(f'{self.mounting_file}: {self.alignment.mounting.describe()}')
+        elif self.mounting_file:
+            self.get_logger().info(f'{self.mounting_file} does not exist yet: a capture will write it')
         self.recent = core_mounting.RecentPairs(float(cfg['reference_duration']))
         self.create_service(Trigger, '~/capture_reference', self.on_capture)
         self.create_service(Trigger, '~/clear_mounting', self.on_clear)
@@ -140,22 +139,18 @@ class JointAnglesNode(Node):
             response.success, response.message = False, str(exc)
             self.get_logger().warning(f'capture refused: {exc}')
             return response
-        if self.alignment.window is not None:
-            self.alignment.window.done = True  # a capture on request replaces the one at start
-        response.success, response.message = True, self._use(m)
+        response.success, response.message = True, self._use(m)  # replaces a capture still waiting at start
         return response
 
     def on_clear(self, request, response):
-        self.alignment.mounting = None
-        if self.alignment.window is not None:
-            self.alignment.window.done = True
+        self.alignment.use(None)
         response.success, response.message = True, 'mounting alignment cleared (file left as it is)'
         self.get_logger().info(response.message)
         return response
 
     def _use(self, m: core_mounting.Mounting) -> str:
         """Make ``m`` the mounting in use, save it when a file is set; the log line."""
-        self.alignment.mounting = m
+        self.alignment.use(m)
         text = m.describe()
         if self.mounting_file:
             try:
@@ -201,8 +196,7 @@ class JointAnglesNode(Node):
         self.publish(out_stamp, up, fo)
 
     @staticmethod
-    def _stamp(t_ns: int):
-        from builtin_interfaces.msg import Time
+    def _stamp(t_ns: int) -> Time:
         return Time(sec=t_ns // 1_000_000_000, nanosec=t_ns % 1_000_000_000)
 
     def publish(self, stamp, up, fo) -> None:
