@@ -22,7 +22,6 @@ stays flat however long the bag. Raw packets (WimuPacket) are decoded through
 from __future__ import annotations
 
 import dataclasses
-import math
 import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -43,9 +42,8 @@ from wimu_ros.core.driver_core import DriverCore
 from wimu_ros.core.framing import encode_am
 from wimu_ros.core.layout import PacketDecoder
 from wimu_ros.core.pairing import DtRule, Pairer
+from wimu_ros.core.types import COV_NOT_PROVIDED, COV_ORIENTATION
 
-ORIENTATION_VAR = math.radians(2.0) ** 2
-"""Orientation variance reported on valid estimates (the orientation node's value)."""
 JOINT_TOPIC = '/arm/joint_states'
 
 
@@ -421,16 +419,14 @@ def _si_messages(r: Any) -> list[tuple[str, tuple[str, Any]]]:
 def _write_orientations(dst: wr.BagWriter, track: SensorTrack, res: dict[str, Any]) -> None:
     t = typestore().types
     Quaternion = t['geometry_msgs/msg/Quaternion']
-    valid_cov = np.diag([ORIENTATION_VAR] * 3).reshape(9)
-    invalid_cov = np.array([-1.0] + [0.0] * 8)
     data_topic = rd.prefix_topic(track.prefix, rd.DATA)
     rpy_topic = rd.prefix_topic(track.prefix, rd.RPY)
     for k, imu in enumerate(res['imu']):
         qx, qy, qz, qw = (float(c) for c in res['quat'][k])
         log_time = int(res['log_time'][k])
         out = dataclasses.replace(imu, orientation=Quaternion(x=qx, y=qy, z=qz, w=qw),
-                                  orientation_covariance=(valid_cov if res['valid'][k]
-                                                          else invalid_cov).copy())
+                                  orientation_covariance=(COV_ORIENTATION if res['valid'][k]
+                                                          else COV_NOT_PROVIDED).copy())
         dst.write(data_topic, wr.IMU, log_time, out)
         rpy = t[wr.VECTOR3_STAMPED](header=imu.header, vector=t['geometry_msgs/msg/Vector3'](
             x=float(res['pitch'][k]), y=float(res['yaw'][k]), z=float(res['roll'][k])))

@@ -17,7 +17,7 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.rosbag2.writer import WriterError
 
 from wimu_ros.bag.typestore import WIMU_PACKET, has_type, typestore
-from wimu_ros.core.types import AmPacket
+from wimu_ros.core.types import COV_NOT_PROVIDED, COV_ZERO, AmPacket
 
 STORAGES = {'sqlite3': StoragePlugin.SQLITE3, 'mcap': StoragePlugin.MCAP}
 BAG_VERSION = 8
@@ -29,9 +29,6 @@ VECTOR3_STAMPED = 'geometry_msgs/msg/Vector3Stamped'
 CLOCK = 'rosgraph_msgs/msg/Clock'
 RAW_TOPIC = '/wimu/raw'
 """Topic of the raw radio packets (WimuPacket) in bags."""
-
-_UNKNOWN_COV = np.array([-1.0] + [0.0] * 8)
-_ZERO_COV = np.zeros(9)
 
 
 class BagWriter:
@@ -147,19 +144,19 @@ def imu_msg(stamp: int, frame_id: str, accel: Sequence[float] | np.ndarray | Non
     t = typestore().types
     if orientation is None:
         quat = t['geometry_msgs/msg/Quaternion'](x=0.0, y=0.0, z=0.0, w=1.0)
-        o_cov = _UNKNOWN_COV
+        o_cov = COV_NOT_PROVIDED
     else:
         qx, qy, qz, qw = (float(c) for c in orientation)
         quat = t['geometry_msgs/msg/Quaternion'](x=qx, y=qy, z=qz, w=qw)
-        o_cov = _cov(orientation_cov, _ZERO_COV)
+        o_cov = _cov(orientation_cov, COV_ZERO)
     return t[IMU](
         header=header(stamp, frame_id),
         orientation=quat,
         orientation_covariance=np.array(o_cov, dtype=np.float64),
         angular_velocity=_vec3(gyro),
-        angular_velocity_covariance=_cov(gyro_cov, _UNKNOWN_COV if gyro is None else _ZERO_COV),
+        angular_velocity_covariance=_cov(gyro_cov, COV_NOT_PROVIDED if gyro is None else COV_ZERO),
         linear_acceleration=_vec3(accel),
-        linear_acceleration_covariance=_cov(accel_cov, _UNKNOWN_COV if accel is None else _ZERO_COV),
+        linear_acceleration_covariance=_cov(accel_cov, COV_NOT_PROVIDED if accel is None else COV_ZERO),
     )
 
 
@@ -167,7 +164,7 @@ def mag_msg(stamp: int, frame_id: str, field: Sequence[float] | np.ndarray,
             cov: Sequence[float] | None = None) -> Any:
     """sensor_msgs/MagneticField in tesla."""
     return typestore().types[MAG](header=header(stamp, frame_id), magnetic_field=_vec3(field),
-                                  magnetic_field_covariance=_cov(cov, _ZERO_COV))
+                                  magnetic_field_covariance=_cov(cov, COV_ZERO))
 
 
 def joint_state_msg(stamp: int, names: Sequence[str], positions: Sequence[float] | np.ndarray,

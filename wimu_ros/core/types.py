@@ -4,7 +4,19 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Optional
 
+import math
+
 import numpy as np
+
+# REP 145 covariances (row-major 3 x 3), the same in the nodes, `wimu process` and bags
+COV_NOT_PROVIDED = np.array([-1.0] + [0.0] * 8)
+"""covariance[0] = -1: the message does not carry this quantity."""
+COV_ZERO = np.zeros(9)
+"""Provided, uncertainty not known."""
+ORIENTATION_VARIANCE = math.radians(2.0) ** 2
+"""rad^2 reported on each axis of a valid orientation: the ecompass and fused methods
+are within a few degrees on slow motion (README accuracy tables)."""
+COV_ORIENTATION = np.diag([ORIENTATION_VARIANCE] * 3).ravel()
 
 
 @dataclass

@@ -16,7 +16,6 @@ import queue
 import threading
 import time
 
-import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -25,14 +24,13 @@ from sensor_msgs.msg import Imu, MagneticField
 from wimu_ros.core import calibration as core_calibration
 from wimu_ros.core.driver_core import DriverCore
 from wimu_ros.core.layout import LayoutError, PacketDecoder
+from wimu_ros.core.types import COV_NOT_PROVIDED, COV_ZERO
 from wimu_ros.nodes.params import (Param, ParameterValueError, declare_all, parse_sensors,
                                    positive)
 
 # deep queues: a busy machine may stall a subscriber for a moment; nothing is lost
 QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
 ZERO3 = (0.0, 0.0, 0.0)
-ZERO9 = np.zeros(9)
-UNKNOWN = np.array([-1.0] + [0.0] * 8)  # REP 145: covariance [0] = -1 means "not measured"
 BAUDS = (9600, 19200, 38400, 57600, 115200, 230400, 460800, 921600)
 
 PARAMS = [
@@ -162,7 +160,7 @@ class DriverNode(Node):
         self.raw_writer = RawBagThread(cfg['raw_bag'], self.get_logger()) if cfg['raw_bag'] else None
         self.published = 0
         self._imu_msg, self._mag_msg = Imu(), MagneticField()
-        self._imu_msg.orientation_covariance = UNKNOWN
+        self._imu_msg.orientation_covariance = COV_NOT_PROVIDED
         self.link = self._make_link()
         self.link.start()
 
@@ -232,9 +230,9 @@ class DriverNode(Node):
             imu.header.frame_id = r.frame_id
             w, a = imu.angular_velocity, imu.linear_acceleration
             w.x, w.y, w.z = ZERO3 if r.gyro is None else r.gyro.tolist()
-            imu.angular_velocity_covariance = UNKNOWN if r.gyro is None else ZERO9
+            imu.angular_velocity_covariance = COV_NOT_PROVIDED if r.gyro is None else COV_ZERO
             a.x, a.y, a.z = ZERO3 if r.accel is None else r.accel.tolist()
-            imu.linear_acceleration_covariance = UNKNOWN if r.accel is None else ZERO9
+            imu.linear_acceleration_covariance = COV_NOT_PROVIDED if r.accel is None else COV_ZERO
             pub_imu.publish(imu)
             if self.raw_writer is not None and r.sample_index == 0:
                 self.raw_writer.put(r)

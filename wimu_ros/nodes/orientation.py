@@ -10,9 +10,6 @@ The maths is wimu_ros.core.orientation; this node only pairs and publishes.
 """
 from __future__ import annotations
 
-import math
-
-import numpy as np
 from geometry_msgs.msg import Vector3Stamped
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -20,15 +17,11 @@ from sensor_msgs.msg import Imu, MagneticField
 
 from wimu_ros.core import orientation as core_orientation
 from wimu_ros.core.pairing import DtRule, Pairer
+from wimu_ros.core.types import COV_NOT_PROVIDED, COV_ORIENTATION
 from wimu_ros.nodes.params import Param, ParameterValueError, declare_all, positive, sensor_names
 
 # deep queues: a busy machine may stall a node for a moment; nothing is lost
 QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
-# orientation uncertainty we report (rad^2 on the diagonal); the ecompass and
-# fused methods are within a few degrees on slow motion (see README table)
-ORIENTATION_VAR = math.radians(2.0) ** 2
-VALID_COVARIANCE = np.diag([ORIENTATION_VAR] * 3).ravel()
-NO_ORIENTATION = np.array([-1.0] + [0.0] * 8)  # REP 145: no orientation in this message
 
 PARAMS = [
     Param('sensors', ['1:upper_arm', '2:forearm'], "sensors as 'NODE_ID:NAME' (or NAME)"),
@@ -91,7 +84,7 @@ class SensorTrack:
         # accelerations and their covariances are the input's, the orientation is all new
         o = imu.orientation
         o.x, o.y, o.z, o.w = res.quat.tolist()
-        imu.orientation_covariance = VALID_COVARIANCE if res.valid else NO_ORIENTATION
+        imu.orientation_covariance = COV_ORIENTATION if res.valid else COV_NOT_PROVIDED
         self.pub_imu.publish(imu)
         rpy = self.rpy
         rpy.header = imu.header
