@@ -21,7 +21,7 @@ from wimu_ros.bag import writer as wr
 from wimu_ros.bag.typestore import WIMU_PACKET, has_type
 from wimu_ros.core.driver_core import DriverCore
 from wimu_ros.core.layout import PacketDecoder
-from wimu_ros.core.simulate import ArmTrajectory, Session, sample_times, simulate_session
+from wimu_ros.core.simulate import ArmTrajectory, Session, stream_sessions
 
 REFERENCE_TOPIC = '/reference/joint_states'
 DEFAULT_T0 = 1_700_000_000.0
@@ -38,33 +38,19 @@ def sensor_topics(name: str) -> tuple[str, str]:
 
 def session_chunks(protocol: str = 'free', duration: float | None = None, rate_hz: float = 20.0,
                    chunk_seconds: float = CHUNK_SECONDS, **kwargs: Any) -> Iterator[Session]:
-    """One session of ``duration`` s (default: the protocol's) as consecutive chunks.
+    """One session of ``duration`` s (default: the protocol's) as consecutive chunks of
+    ``chunk_seconds`` (``core.simulate.stream_sessions`` with ``total``).
 
     ``kwargs`` go to ``simulate_session``. Together the chunks hold exactly the
     samples of ``simulate_session(protocol, duration, rate_hz, ...)``, on one
     continuous trajectory with continuing packet numbers; the first chunk
     equals the first ``chunk_seconds`` of that session, later ones draw their
-    own noise (``simulate_session(chunk=k)``). Same arguments, same chunks.
+    own noise. Same arguments, same chunks.
     """
     if duration is None:
         duration = ArmTrajectory(protocol, kwargs.get('speed', 'slow'), kwargs.get('side', 'right'),
                                  kwargs.get('heading', 0.0), kwargs.get('start_rest')).default_duration
-    total = len(sample_times(duration, rate_hz))
-    per = int(chunk_seconds * rate_hz + 1e-9)
-    if per < 1:
-        raise ValueError(f'chunk_seconds {chunk_seconds} at {rate_hz} Hz holds no sample')
-    if total <= per:
-        yield simulate_session(protocol, duration, rate_hz, **kwargs)
-        return
-    numbers: int | dict[int, int] = kwargs.pop('packet_start', 0)
-    start = float(kwargs.pop('t0', 0.0))
-    for k, first in enumerate(range(0, total, per)):
-        n = min(per, total - first)
-        s = simulate_session(protocol, n / rate_hz, rate_hz, t0=start + first / rate_hz,
-                             packet_start=numbers, chunk=k, **kwargs)
-        numbers = {nid: int(r.packet_number[-1]) + 1 for nid, r in s.raw.items()}
-        yield s
-        del s  # before the next chunk is simulated
+    yield from stream_sessions(protocol, chunk_seconds, rate_hz, total=duration, **kwargs)
 
 
 def write_session(out: str | Path, session: Session | Iterable[Session], t0: float = DEFAULT_T0,

@@ -596,25 +596,33 @@ def merge_wire(*sessions: Session) -> Iterator[tuple[float, bytes]]:
 
 
 def stream_sessions(protocol: str = 'free', duration: Optional[float] = None, rate_hz: float = 20.0,
-                    seed: int = 0, **kwargs) -> Iterator[Session]:
-    """Endless consecutive sessions of one protocol: time and packet numbers continue.
+                    seed: int = 0, total: Optional[float] = None, **kwargs) -> Iterator[Session]:
+    """Consecutive sessions of one protocol: time and packet numbers continue.
 
     Each chunk lasts ``duration`` (default: the protocol's); the motion is one
     continuous trajectory, the sensors' misalignments stay fixed and each chunk
-    draws fresh noise.
+    draws fresh noise (the first is ``simulate_session`` of the same arguments).
+    ``total`` (s): end after the samples of a session that long, the last chunk
+    shorter; None: endless. ``kwargs`` go to ``simulate_session`` (``t0`` and
+    ``packet_start`` set where the first chunk starts).
     """
     chunk_len = ArmTrajectory(protocol, kwargs.get('speed', 'slow'), kwargs.get('side', 'right'),
-                              start_rest=kwargs.get('start_rest')).default_duration \
+                              kwargs.get('heading', 0.0), kwargs.get('start_rest')).default_duration \
         if duration is None else duration
     if chunk_len * rate_hz < 1:
         raise ValueError(f'a chunk of {chunk_len} s at {rate_hz} Hz holds no sample')
-    t0 = 0.0
+    per = len(sample_times(chunk_len, rate_hz))
+    left = None if total is None else len(sample_times(total, rate_hz))
+    t0 = float(kwargs.pop('t0', 0.0))
     numbers: int | dict[int, int] = kwargs.pop('packet_start', 0)
     k = 0
-    while True:
-        s = simulate_session(protocol, chunk_len, rate_hz, seed=seed, t0=t0, packet_start=numbers,
+    while left is None or left > 0:
+        n = per if left is None else min(per, left)
+        s = simulate_session(protocol, n / rate_hz, rate_hz, seed=seed, t0=t0, packet_start=numbers,
                              chunk=k, **kwargs)
-        yield s
         numbers = {nid: int(r.packet_number[-1]) + 1 for nid, r in s.raw.items()}
-        t0 += len(s.t) / rate_hz
+        t0 += n / rate_hz
         k += 1
+        left = None if left is None else left - n
+        yield s
+        del s  # freed before the next chunk is simulated
