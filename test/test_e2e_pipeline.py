@@ -87,9 +87,12 @@ def test_five_protocols_live_over_dds(tmp_path, ros_env, method):
     # count both from the first joint state's stamp on
     # (from the later of the first joint state and the first raw sample this test saw:
     # each subscription of this test is discovered on its own)
+    # up to the earlier of the two last stamps: samples still in flight through the
+    # two nodes when the test stops listening are not lost ones
     t0 = max(stamp(est[0]), stamp(raw[0]))
-    raw_after = sum(stamp(m) >= t0 for m in raw)
-    est_after = sum(stamp(m) >= t0 for m in est)
+    t1 = min(stamp(est[-1]), stamp(raw[-1]))
+    raw_after = sum(t0 <= stamp(m) <= t1 for m in raw)
+    est_after = sum(t0 <= stamp(m) <= t1 for m in est)
     assert abs(est_after - raw_after) <= 2, (est_after, raw_after, len(est), len(raw))
     assert len(est) >= 2 * samples - 800, (len(est), received)
     names, est_s = series(est)

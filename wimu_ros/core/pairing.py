@@ -91,11 +91,12 @@ class DtRule:
     """dt between a sensor's consecutive samples: the stamp difference.
 
     The first sample uses 1/rate_hz. A sample whose stamp does not advance
-    gets 0: with receive stamps, samples held up by a stall arrive together
-    with one stamp, and the first of them already counted the time since the
-    sample before (giving each 1/rate_hz instead over-counted the time, and the
-    gyro integration turned the orientation too far: 11 deg of elbow flexion
-    RMSE after one 68 ms stall at 100 Hz in fast motion). A stamp more than
+    gets 0: samples held up by a stall can arrive together with one stamp (the
+    driver itself spaces its receive stamps 1 us apart, other sources may not),
+    and the first of them already counted the time since the sample before
+    (giving each 1/rate_hz instead over-counted the time, and the gyro
+    integration turned the orientation too far: 11 deg of elbow flexion RMSE
+    after one 68 ms stall at 100 Hz in fast motion). A stamp more than
     ``restart`` s back (the clock set back, a bag replayed again) starts the
     clock again with 1/rate_hz. The offline processor applies the same rule.
     """
