@@ -51,6 +51,7 @@ from wimu_ros.bag.typestore import WIMU_PACKET
 from wimu_ros.core import arm
 from wimu_ros.core import calibration as cal_mod
 from wimu_ros.core import chain as core_chain
+from wimu_ros.core.clocks import ClockAligner
 from wimu_ros.core import constraint as core_constraint
 from wimu_ros.core import frames
 from wimu_ros.core import mounting as core_mounting
@@ -204,9 +205,15 @@ MAG_ROW = np.dtype([('stamp', '<i8'), ('magnetic_field', '<f8', (3,))])
 class SensorTrack:
     """One sensor: pairing, dt rule, orientation method; messages in, results out, in bulk."""
 
-    def __init__(self, prefix: str, opts: ProcessOptions, wimu_sensor: bool) -> None:
+    def __init__(self, prefix: str, opts: ProcessOptions, wimu_sensor: bool, source: str | None = None,
+                 clocks: ClockAligner | None = None) -> None:
         self.prefix = rd.normalize_prefix(prefix)
         self.name = rd.sensor_name(prefix)
+        self.source = source or rd.prefix_topic(self.prefix, rd.DATA_RAW)
+        """The topic its IMU samples are read from (``reader.imu_input``)."""
+        self.clocks = clocks
+        """Header stamps on a clock of the sensor's own are moved onto the bag's receive clock
+        for the pairing (core.clocks); the messages written keep their stamps."""
         self.pairer = Pairer()
         self.gate = RateGate(self.prefix or '/', opts.rate_hz or None, hold=opts.method == 'fused')
         self.preset = core_orientation.resolve_fused_preset(opts.fused_preset, wimu_sensor)
@@ -276,6 +283,11 @@ class SensorTrack:
         for g in mag_groups:
             mags['stamp'][g.index] = cdr_fast.stamps_of(g.rec)
             mags['magnetic_field'][g.index] = cdr_fast.vec3_of(g.rec, 'magnetic_field')
+        if self.clocks is not None:
+            shift = self.clocks.shift(self.source, imus['stamp'], imus['log_time'])
+            if shift:
+                imus['stamp'] += shift
+                mags['stamp'] += shift
         self._pair(kinds, imus, mags)
 
     def add_samples(self, s: wr.SampleArrays, log_times: np.ndarray) -> bool:
@@ -557,17 +569,23 @@ def _process(inp: str | Path, out: Path, tmp: Path, opts: ProcessOptions | None,
             prefixes = [f'/wimu/{n}' for n in node_sensors.values()]
         elif asked is not None:
             prefixes = [rd.normalize_prefix(p) for p in asked]
-            missing = [p for p in prefixes if rd.prefix_topic(p, rd.DATA_RAW) not in bag.topics]
+            missing = [p for p in prefixes if rd.imu_input(bag.topics, p) is None]
             if missing:
-                raise ValueError(f'{inp}: no {rd.DATA_RAW} topic under prefix '
+                raise ValueError(f'{inp}: no {rd.DATA_RAW} (nor sensor_msgs/Imu {rd.DATA}) topic under prefix '
                                  + ', '.join(p or '/' for p in missing))
         else:
-            prefixes = found
+            prefixes = found or rd.data_only_prefixes(bag.topics)
         if not prefixes:
-            raise ValueError(f'{inp}: no sensor topics (P/{rd.DATA_RAW}) and no raw packets')
+            raise ValueError(f'{inp}: no sensor topics (P/{rd.DATA_RAW} or P/{rd.DATA}) and no raw packets')
         # the WIMU's own sensors (decoded here or found as /wimu/<name>) are Shimmer2r
-        tracks = {p: SensorTrack(p, opts, from_raw or (asked is None and p.startswith('/wimu/')))
+        clocks = ClockAligner()
+        tracks = {p: SensorTrack(p, opts, from_raw or (asked is None and p.startswith('/wimu/')),
+                                 None if from_raw else rd.imu_input(bag.topics, p), clocks)
                   for p in prefixes}
+        for t in tracks.values():
+            if t.source != rd.prefix_topic(t.prefix, rd.DATA_RAW):
+                report.notes.append(f'{t.source}: read as the samples ({t.prefix or "/"} has no {rd.DATA_RAW}); '
+                                    'its orientation is replaced by this method\'s')
         if opts.method == 'fused':
             presets = sorted({t.preset for t in tracks.values()})
             report.notes += [core_orientation.describe_fused_preset(pr) + ' for '
@@ -603,7 +621,7 @@ def _process(inp: str | Path, out: Path, tmp: Path, opts: ProcessOptions | None,
         inputs: dict[str, tuple[SensorTrack, str]] = {}
         written = {JOINT_TOPIC} if arm_found else set()
         for p, track in tracks.items():
-            inputs[rd.prefix_topic(p, rd.DATA_RAW)] = (track, 'imu')
+            inputs[track.source] = (track, 'imu')
             inputs[rd.prefix_topic(p, rd.MAG)] = (track, 'mag')
             written |= {rd.prefix_topic(p, rd.DATA), rd.prefix_topic(p, rd.RPY)}
             if from_raw:
@@ -657,7 +675,7 @@ def _process(inp: str | Path, out: Path, tmp: Path, opts: ProcessOptions | None,
                     write_joints()
                     return
                 for track in tracks.values():
-                    topics = (rd.prefix_topic(track.prefix, rd.DATA_RAW), rd.prefix_topic(track.prefix, rd.MAG))
+                    topics = (track.source, rd.prefix_topic(track.prefix, rd.MAG))
                     imu_at, mag_at = chunk.select(topics[0]), chunk.select(topics[1])
                     if not (len(imu_at) or len(mag_at)):
                         continue
@@ -707,6 +725,7 @@ def _process(inp: str | Path, out: Path, tmp: Path, opts: ProcessOptions | None,
         for name, n in sorted(report.fallbacks.items()):
             report.notes.append(f'method fused: {n} of {by_name[name].count} orientations of {name} '
                                 'are ecompass (no usable gyroscope sample)')
+        report.warnings += clocks.notes + clocks.drift_notes()
         report.rates = {t.name: t.gate.rate for t in tracks.values()}
         report.notes += [t.gate.note for t in tracks.values() if t.gate.note and not t.gate.warning]
         report.warnings += [t.gate.note for t in tracks.values() if t.gate.warning]

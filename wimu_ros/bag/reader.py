@@ -453,3 +453,24 @@ def imu_prefixes(topics: Iterable[str]) -> list[str]:
     """Prefixes P with a ``P/imu/data_raw`` topic, sorted ('' = root namespace)."""
     tail = '/' + DATA_RAW
     return sorted(t[: -len(tail)] for t in topics if t.endswith(tail))
+
+
+IMU_TYPE = 'sensor_msgs/msg/Imu'
+
+
+def imu_input(topics: dict[str, TopicInfo], prefix: str) -> str | None:
+    """The topic a sensor's samples are read from: ``P/imu/data_raw``; without one, ``P/imu/data``
+    when it is a sensor_msgs/Imu (an IMU whose driver publishes only its own filter's output,
+    as many do: its gyro and accelerometer are read, its orientation is not used). None: neither."""
+    for suffix in (DATA_RAW, DATA):
+        info = topics.get(prefix_topic(prefix, suffix))
+        if info is not None and (suffix == DATA_RAW or info.msgtype == IMU_TYPE):
+            return info.name
+    return None
+
+
+def data_only_prefixes(topics: dict[str, TopicInfo]) -> list[str]:
+    """Prefixes P with a sensor_msgs/Imu ``P/imu/data`` and no ``P/imu/data_raw``, sorted."""
+    tail = '/' + DATA
+    return sorted(t[: -len(tail)] for t, info in topics.items()
+                  if t.endswith(tail) and info.msgtype == IMU_TYPE and t[: -len(tail)] + '/' + DATA_RAW not in topics)

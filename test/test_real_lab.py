@@ -1,0 +1,184 @@
+"""Bags as other labs record them (written with rosbags itself, not the package's writer),
+through `wimu process --constraint`: what the package's own bags never have."""
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rosbags.rosbag2 import StoragePlugin, Writer
+from rosbags.typesys import Stores, get_typestore
+
+from wimu_ros.bag.reader import BagReader
+from wimu_ros.core import twoseg as sc
+
+TS = get_typestore(Stores.ROS2_JAZZY)
+IMU, MAG = 'sensor_msgs/msg/Imu', 'sensor_msgs/msg/MagneticField'
+T0 = 1_700_000_000.0
+PA, PB = '/lab/a', '/lab/b'
+AXIS_A, AXIS_B = (0.2, 0.9, 0.3), (-0.4, 0.8, 0.1)
+SPEC = f'{PA}:{PB}:hinge:0.2,0.9,0.3:-0.4,0.8,0.1'
+LATENCY = 0.004
+"""s: each message's receive (log) time after its sample."""
+
+
+@pytest.fixture(scope='module')
+def chain():
+    return sc.make_chain('hinge', duration=30.0, seed=4, axis_a=AXIS_A, axis_b=AXIS_B)
+
+
+def _v3(v):
+    return TS.types['geometry_msgs/msg/Vector3'](x=float(v[0]), y=float(v[1]), z=float(v[2]))
+
+
+def _header(stamp_ns: int, frame: str):
+    T = TS.types
+    return T['std_msgs/msg/Header'](stamp=T['builtin_interfaces/msg/Time'](
+        sec=stamp_ns // 1_000_000_000, nanosec=stamp_ns % 1_000_000_000), frame_id=frame)
+
+
+def write_lab_bag(path: Path, ch: sc.TwoSegmentData, storage: str = 'sqlite3', imu_topic: str = 'imu/data_raw',
+                  mag: bool = True, offsets=(0.0, 0.0), receive=None, orientation=False) -> None:
+    """A two-sensor bag as ``ros2 bag record`` of other IMUs' drivers writes it: receive (log)
+    times LATENCY s after each sample (``receive``: a function of the sample time instead),
+    header stamps on each sensor's own clock (``offsets`` s added), frame ids ``imu_link``,
+    the IMU's own orientation in the message when ``orientation`` (or on ``imu/data``)."""
+    T = TS.types
+    plugin = StoragePlugin.MCAP if storage == 'mcap' else StoragePlugin.SQLITE3
+    with Writer(path, version=8, storage_plugin=plugin) as w:
+        conns = {}
+        for p in (PA, PB):
+            conns[p, 'imu'] = w.add_connection(f'{p}/{imu_topic}', IMU, typestore=TS)
+            if mag:
+                conns[p, 'mag'] = w.add_connection(f'{p}/imu/mag', MAG, typestore=TS)
+        own = orientation or imu_topic == 'imu/data'
+        for k, t in enumerate(ch.t.tolist()):
+            log = int(round(1e9 * (T0 + (receive(t) if receive else t + LATENCY))))
+            for p, off, g, a, m, R in zip((PA, PB), offsets, (ch.gyr_a, ch.gyr_b), (ch.acc_a, ch.acc_b),
+                                          (ch.mag_a, ch.mag_b), (ch.R_a, ch.R_b)):
+                h = _header(int(round(1e9 * (T0 + t + off))), 'imu_link')
+                q = sc.Rotation.from_matrix(R[k]).as_quat() if own else (0.0, 0.0, 0.0, 1.0)
+                msg = T[IMU](header=h, orientation=T['geometry_msgs/msg/Quaternion'](
+                    x=q[0], y=q[1], z=q[2], w=q[3]),
+                    orientation_covariance=np.array([0.01, 0, 0, 0, 0.01, 0, 0, 0, 0.01] if own else [-1.0] + [0.0] * 8),
+                    angular_velocity=_v3(g[k]), angular_velocity_covariance=np.zeros(9),
+                    linear_acceleration=_v3(a[k]), linear_acceleration_covariance=np.zeros(9))
+                w.write(conns[p, 'imu'], log, TS.serialize_cdr(msg, IMU))
+                if mag:
+                    w.write(conns[p, 'mag'], log, TS.serialize_cdr(T[MAG](
+                        header=h, magnetic_field=_v3(m[k]), magnetic_field_covariance=np.zeros(9)), MAG))
+
+
+def wimu_process(*args) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, '-m', 'wimu_ros.cli', 'process', *map(str, args)],
+                          capture_output=True, text=True, timeout=300)
+
+
+def process(src: Path, out: Path, *extra: str) -> subprocess.CompletedProcess:
+    r = wimu_process(src, out, '--method', 'fused', '--fused-preset', 'default', '--prefix', PA,
+                     '--prefix', PB, '--constraint', SPEC, *extra)
+    assert r.returncode == 0, r.stderr
+    return r
+
+
+def outputs(path: Path, prefix: str) -> tuple[np.ndarray, np.ndarray]:
+    """(header stamps ns, quaternions) of P/imu/data in OUT."""
+    stamps, quats = [], []
+    with BagReader(path) as bag:
+        for _, _, _, m in bag.messages([f'{prefix}/imu/data']):
+            stamps.append(m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec)
+            o = m.orientation
+            quats.append((o.x, o.y, o.z, o.w))
+    return np.array(stamps), np.array(quats)
+
+
+def rmse_after(ch: sc.TwoSegmentData, out: Path, skip_s: float = 10.0) -> float:
+    (_, qa), (_, qb) = outputs(out, PA), outputs(out, PB)
+    assert len(qa) == len(qb) == len(ch.t)
+    e = sc.relative_error_deg(ch.R_a, ch.R_b, qa, qb)[ch.t >= skip_s]
+    return float(np.sqrt(np.mean(e ** 2)))
+
+
+@pytest.fixture(scope='module')
+def reference(chain, tmp_path_factory):
+    """The plain recording (imu/data_raw + imu/mag, one clock, SQLite) processed."""
+    d = tmp_path_factory.mktemp('ref')
+    write_lab_bag(d / 'in.bag', chain)
+    process(d / 'in.bag', d / 'out.bag')
+    return d / 'out.bag'
+
+
+def test_the_plain_recording_is_right(chain, reference):
+    assert rmse_after(chain, reference) < 2.0
+
+
+@pytest.mark.parametrize('storage, imu_topic, mag', [
+    ('mcap', 'imu/data_raw', True),     # MCAP, as ros2 bag record writes by default since Iron
+    ('sqlite3', 'imu/data', True),      # only imu/data (the IMU's own filter output) and imu/mag
+    ('mcap', 'imu/data', False),        # only imu/data, no magnetometer topic
+])
+def test_other_storage_and_topics_give_the_same_orientations(chain, reference, tmp_path, storage, imu_topic, mag):
+    """The same samples in MCAP, or on imu/data with the IMU's own orientation in them (before:
+    'no imu/data_raw topic under prefix /lab/a, /lab/b', exit 1): bit for bit the plain
+    recording's orientations (the constraint runs 6D, so no magnetometer changes nothing)."""
+    write_lab_bag(tmp_path / 'in', chain, storage=storage, imu_topic=imu_topic, mag=mag)
+    r = process(tmp_path / 'in', tmp_path / 'out.bag')
+    for p in (PA, PB):
+        s_ref, q_ref = outputs(reference, p)
+        s, q = outputs(tmp_path / 'out.bag', p)
+        assert np.array_equal(s, s_ref) and np.array_equal(q, q_ref)
+    if imu_topic == 'imu/data':
+        assert (f"wimu process: {PB}/imu/data: read as the samples ({PB} has no imu/data_raw); its "
+                "orientation is replaced by this method's") in r.stderr.splitlines()
+        assert f'replaced input topics: {PA}/imu/data, {PB}/imu/data' in r.stderr
+
+
+def test_own_orientation_beside_raw_data_is_not_used(chain, reference, tmp_path):
+    write_lab_bag(tmp_path / 'in.bag', chain, orientation=True)
+    process(tmp_path / 'in.bag', tmp_path / 'out.bag')
+    assert np.array_equal(outputs(tmp_path / 'out.bag', PB)[1], outputs(reference, PB)[1])
+
+
+def test_sensor_clocks_seconds_apart_are_paired_on_the_receive_clock(chain, reference, tmp_path):
+    """B's header stamps 3 s ahead of A's (its own clock), receive times right: before, the
+    constraint paired B with A's samples of 3 s earlier (47 deg RMSE after 10 s on a 60 s
+    recording, no warning); now one warning naming the topic, the stamps written as they
+    came, and the orientations within 0.5 deg of the one-clock recording's."""
+    write_lab_bag(tmp_path / 'in.bag', chain, offsets=(0.0, 3.0))
+    r = process(tmp_path / 'in.bag', tmp_path / 'out.bag')
+    warn = [ln for ln in r.stderr.splitlines() if 'warning' in ln]
+    assert warn == [f"wimu process: warning: {PB}/imu/data_raw: header.stamp 2.996 s ahead of the bag's receive "
+                    'times (a clock of its own): paired with the other sensors on the receive clock (stamps '
+                    'moved by -2.996 s; the output keeps the original stamps)'], r.stderr
+    s, _ = outputs(tmp_path / 'out.bag', PB)
+    assert np.array_equal(s, np.round(1e9 * (T0 + chain.t + 3.0)).astype(np.int64))
+    (_, qa), (_, qb) = outputs(tmp_path / 'out.bag', PA), outputs(tmp_path / 'out.bag', PB)
+    (_, ra), (_, rb) = outputs(reference, PA), outputs(reference, PB)
+    late = chain.t >= 10.0
+    diff = sc.relative_error_deg(sc.Rotation.from_quat(ra).as_matrix(), sc.Rotation.from_quat(rb).as_matrix(),
+                                 qa, qb)[late]
+    assert float(np.sqrt(np.mean(diff ** 2))) < 0.5
+    assert rmse_after(chain, tmp_path / 'out.bag') < 2.0
+
+
+def test_sensors_sharing_a_clock_off_the_receive_clock_keep_their_timing(chain, reference, tmp_path):
+    """Both sensors' stamps 7 s off the receive clock (one system's synchronised clock, the
+    recording PC's set wrong): both are moved by the same shift, so every orientation is the
+    one-clock recording's (to the rounding of dt from other float stamps)."""
+    write_lab_bag(tmp_path / 'in.bag', chain, offsets=(7.0, 7.0))
+    r = process(tmp_path / 'in.bag', tmp_path / 'out.bag')
+    assert f'{PB}/imu/data_raw: header.stamp 6.996 s ahead' in r.stderr and '(the same clock)' in r.stderr
+    for p in (PA, PB):
+        assert np.allclose(outputs(tmp_path / 'out.bag', p)[1], outputs(reference, p)[1], rtol=0, atol=1e-6)
+
+
+def test_receive_times_that_are_no_clock_move_nothing(chain, reference, tmp_path):
+    """A bag converted from files: every receive time within 0.1 s (the moment of writing), B's
+    stamps 3 s off: nothing is moved (a note says why), as before."""
+    write_lab_bag(tmp_path / 'in.bag', chain, offsets=(0.0, 3.0), receive=lambda t: 50.0 + t / 300.0)
+    r = process(tmp_path / 'in.bag', tmp_path / 'out.bag')
+    assert f'{PB}/imu/data_raw: header stamps' in r.stderr and 'no receive clock' in r.stderr
+    assert 'a clock of its own' not in r.stderr
+    assert rmse_after(chain, tmp_path / "out.bag") > 3.0 > rmse_after(chain, reference) + 1.0  # paired 3 s off

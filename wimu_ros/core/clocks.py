@@ -1,0 +1,129 @@
+"""Each sensor's header-stamp clock against the recording's receive clock (no rclpy).
+
+ROS drivers mostly stamp a sample with the host's clock when it arrives; some stamp it
+with the IMU's own clock (time since power-on, or a real-time clock nobody set), and two
+such sensors' stamps are then seconds apart for samples taken at the same instant. Every
+stage that pairs sensors (a joint constraint, the joint merge) pairs them by stamp, so
+such a recording pairs B's samples with A's of seconds earlier: on a 60 s hinge
+recording with B's clock 3 s ahead the constraint's relative orientation was 47 deg RMSE
+instead of 1.1, with no word said.
+
+A bag holds a second clock for every message, its receive (log) time, the same for all
+topics. ``ClockAligner`` compares each sensor's header stamps of its first samples with
+their receive times: the smallest difference (receive - stamp, the offset plus the
+shortest delivery latency) is the sensor clock's offset. A sensor within
+``TOLERANCE_S`` of the receive clock is left as it is (a host-stamped driver; the
+latency is not a clock error, and its stamps are the better ones). One further off has
+its stamps moved onto the receive clock by that offset for the pairing (its dt still
+comes from its own stamps: a constant shift does not change them), unless its offset
+agrees within ``SAME_S`` with a sensor already moved: sensors that share a clock (one
+system's synchronised units, a host clock set wrong) keep their relative timing
+exactly. Receive times that do not advance with the stamps (a bag converted from a file,
+every log time the moment of writing) are no clock: nothing is moved then.
+
+What it cannot see: a drifting clock (a constant offset is taken from the first
+samples; a crystal's 50 ppm is 0.09 s after 30 min, `drift_note` reports it at the end).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Optional
+
+import numpy as np
+
+TOLERANCE_S = 0.25
+"""s: a sensor's stamps within this of the receive clock are the host's clock (left alone)."""
+
+SAME_S = 0.02
+"""s: sensors whose offsets agree this well share a clock and are moved by the same shift."""
+
+LEARN = 200
+"""Samples of a sensor's first batch its offset is measured on."""
+
+MIN_SAMPLES = 10
+"""Fewer first samples than this decide nothing (no shift)."""
+
+RATE_TOLERANCE = 0.1
+"""Receive times whose span over the first samples differs from the stamps' by more than this
+(relative), or whose spread (receive - stamp) exceeds ``MAX_SPREAD_S``, are no receive clock."""
+
+MAX_SPREAD_S = 1.0
+
+DRIFT_NOTE_S = 0.02
+"""s: a sensor's offset at the end this far from its first one is reported (``drift_note``)."""
+
+
+@dataclass
+class SensorClock:
+    """One sensor's decision: ``shift_ns`` added to its header stamps for the pairing."""
+
+    name: str
+    shift_ns: int = 0
+    offset_s: Optional[float] = None
+    """receive - stamp (its minimum over the first samples), None: not measured."""
+    last_offset_s: Optional[float] = None
+    """the same over the latest batch (``observe``)."""
+    first_t: float = 0.0
+    last_t: float = 0.0
+    """s: the stamps of the first and the latest batch's last sample."""
+
+
+@dataclass
+class ClockAligner:
+    """The sensors' clock decisions, each made on its first batch (``shift``)."""
+
+    clocks: dict[str, SensorClock] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
+    """One line per sensor moved (or whose receive times are no clock), for the report."""
+
+    def shift(self, name: str, stamps_ns: np.ndarray, receive_ns: np.ndarray) -> int:
+        """ns to add to ``name``'s header stamps; decided on the first call (later calls only
+        track the offset for ``drift_note``). ``stamps_ns`` and ``receive_ns``: the batch's
+        samples in bag order."""
+        stamps = np.asarray(stamps_ns, dtype=np.int64)
+        recv = np.asarray(receive_ns, dtype=np.int64)
+        c = self.clocks.get(name)
+        if c is not None:
+            if len(stamps):
+                c.last_offset_s = float(np.min(recv - stamps)) * 1e-9
+                c.last_t = float(stamps[-1]) * 1e-9
+            return c.shift_ns
+        c = self.clocks[name] = SensorClock(name)
+        if len(stamps) < MIN_SAMPLES:
+            return 0
+        s, r = stamps[:LEARN], recv[:LEARN]
+        lag = r - s
+        span_s, span_r = float(s.max() - s.min()), float(r.max() - r.min())
+        spread = float(np.percentile(lag, 90) - lag.min()) * 1e-9
+        if span_s <= 0 or abs(span_r / span_s - 1.0) > RATE_TOLERANCE or spread > MAX_SPREAD_S:
+            offset = float(lag.min()) * 1e-9
+            if abs(offset) > TOLERANCE_S:
+                self.notes.append(f'{name}: header stamps {offset:+.3f} s off the receive times, which do not '
+                                  'advance with them (no receive clock): stamps used as they are')
+            return 0
+        c.offset_s = c.last_offset_s = float(lag.min()) * 1e-9
+        c.first_t = c.last_t = float(s[-1]) * 1e-9
+        if abs(c.offset_s) <= TOLERANCE_S:
+            return 0
+        shared = [o for o in self.clocks.values() if o is not c and o.shift_ns and o.offset_s is not None
+                  and abs(o.offset_s - c.offset_s) <= SAME_S]
+        c.shift_ns = shared[0].shift_ns if shared else int(lag.min())
+        side = 'ahead of' if c.offset_s < 0 else 'behind'
+        self.notes.append(f'{name}: header.stamp {abs(c.offset_s):.3f} s {side} the bag\'s receive times (a clock of its '
+                          f'own): paired with the other sensors on the receive clock (stamps moved by '
+                          f'{c.shift_ns * 1e-9:+.3f} s; the output keeps the original stamps)'
+                          + (f', as {shared[0].name} (the same clock)' if shared else ''))
+        return c.shift_ns
+
+    def drift_notes(self) -> list[str]:
+        """Lines for sensors whose offset moved by more than DRIFT_NOTE_S over the recording."""
+        out = []
+        for c in self.clocks.values():
+            if c.offset_s is None or c.last_offset_s is None:
+                continue
+            moved = c.last_offset_s - c.offset_s
+            if abs(moved) > DRIFT_NOTE_S:
+                out.append(f'{c.name}: header stamps drift {moved * 1e3:+.0f} ms against the receive times '
+                           f'over the recording (its clock {-moved / max(c.last_t - c.first_t, 1e-9) * 1e6:+.0f} ppm against them? '
+                           'the pairing with other sensors used the offset of the start)')
+        return out
