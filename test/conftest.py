@@ -203,16 +203,38 @@ def wait_recorded(rec_path: Path, expect: dict[str, int] | None = None, quiet: f
     return counts
 
 
+def play_subscribers(bag: Path, topics: str, record_args: tuple[str, ...], node_subscribers: int) -> int:
+    """How many subscriptions each topic ``wimu play --topics TOPICS`` plays of ``bag`` gets:
+    ``node_subscribers`` (the nodes reading it) and the recorder ``wimu record OUT RECORD_ARGS``
+    when its topics (``--topics``, else the default ones) take in the played ones. A recorder
+    taking in some of them only is refused (one count is awaited on every topic)."""
+    from wimu_ros import cli
+    from wimu_ros.bag.reader import DEFAULT_PATTERNS, BagReader, select_topics
+
+    with BagReader(bag) as reader:
+        played = reader.select([topics])
+    recorded = cli.build_parser('record').parse_args(['record', 'out', *record_args]).topics or DEFAULT_PATTERNS
+    taken = select_topics(played, recorded)
+    if taken and taken != played:
+        raise ValueError(f'the recorder ({list(recorded)}) takes only {taken} of the played {played}')
+    return node_subscribers + bool(taken)
+
+
 def play_through_nodes(bag: Path, rec_path: Path, nodes: list[list[str]], wanted: set[str], env: dict,
                        record_args: tuple[str, ...] = (), rate: float = 4.0, topics: str = '/wimu/*',
-                       expect: dict[str, int] | None = None) -> None:
+                       expect: dict[str, int] | None = None, node_subscribers: int = 1) -> None:
     """bag -> ``wimu play`` (the ``topics`` pattern, default /wimu/*) -> node processes (``python -m`` args each)
     -> ``wimu record`` into ``rec_path``. The recorder is subscribed to every topic of
-    ``wanted`` before anything is played; after the play it is stopped once it has
-    ``expect`` (topic: at least that many) and then nothing new (``wait_recorded``);
-    every process is stopped at the end."""
+    ``wanted`` before anything is played, and the play starts once each played topic is
+    matched by ``node_subscribers`` subscriptions of the nodes and the recorder's when it
+    records the played topics (``play_subscribers``; the recorder subscribes to them only
+    once it sees them in the graph, after the nodes alone could have let the play go);
+    after the play the recorder is stopped once it has ``expect`` (topic: at least that
+    many) and then nothing new (``wait_recorded``); every process is stopped at the end."""
     import signal
     import subprocess
+
+    least = play_subscribers(bag, topics, record_args, node_subscribers)
 
     def start(args):
         return subprocess.Popen([sys.executable, '-m', *args], env=env, cwd=str(REPO),
@@ -222,12 +244,9 @@ def play_through_nodes(bag: Path, rec_path: Path, nodes: list[list[str]], wanted
     try:
         wait_recording(rec, wanted)
         play = subprocess.run([sys.executable, '-m', 'wimu_ros.cli', 'play', str(bag), '--rate', str(rate),
-                               # --delay: the recorder subscribes to the player's topics only once it
-                               # sees them in the graph, after the nodes may have made the player go:
-                               # 2.5 s lost the first 18 of 200 raw samples once on the idle machine
-                               '--topics', topics, '--wait-for-subscribers', '30', '--delay', '6.0'],
-                              env=env, capture_output=True, text=True, timeout=120)
-        assert play.returncode == 0, play.stderr
+                               '--topics', topics, '--wait-for-subscribers', '120', '--min-subscribers', str(least)],
+                              env=env, capture_output=True, text=True, timeout=300)
+        assert play.returncode == 0 and 'short of' not in play.stderr, play.stderr
         wait_recorded(rec_path, expect, alive=lambda: rec.poll() is None)
         rec.send_signal(signal.SIGINT)
         rec.communicate(timeout=60)

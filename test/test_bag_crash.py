@@ -74,7 +74,7 @@ def test_sigkill_mid_recording_keeps_all_but_the_last_second(tmp_path, ros_env, 
         # the player waits for the recorder's subscriptions; it is killed once 5 s of the
         # 20 Hz session (100 messages a topic) are on disk, however long start-up took
         player = subprocess.Popen([sys.executable, '-m', 'wimu_ros.cli', 'play', str(src),
-                                   '--wait-for-subscribers', '60', '--delay', '1', '--quiet'],
+                                   '--wait-for-subscribers', '60', '--min-subscribers', '1', '--quiet'],
                                   env=ros_env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         wait_recorded(rec, tmp_path / 'probe', 100, recorder)
         recorder.send_signal(signal.SIGKILL)

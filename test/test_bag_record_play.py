@@ -163,11 +163,11 @@ def make_play_bag(path: Path) -> list[int]:
     return times_a
 
 
-def run_player_with_subscriber(env, topics, want, play_args):
+def run_player_with_subscriber(env, topics, want, play_args, wait=20):
     sub = subprocess.Popen([sys.executable, '-c', SUBSCRIBER, json.dumps(topics), str(want)],
                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     wait_line(sub, 'stdout', 'ready')
-    play = wimu(['play', *play_args, '--wait-for-subscribers', '20'], env)
+    play = wimu(['play', *play_args, '--wait-for-subscribers', str(wait)], env)
     out, err = sub.communicate(timeout=60)
     return play, json.loads(out.strip().splitlines()[-1])
 
@@ -209,6 +209,63 @@ def test_play_topic_filter_offset_and_loop(tmp_path, ros_env):
     assert pos[:22] == list(range(10, 21)) * 2
     counts = parse_counts(stdout)
     assert set(counts) == {'/a', 'total'} and counts['/a'] >= 22
+
+
+def test_play_waits_for_min_subscribers_a_late_recorder_included(tmp_path, ros_env):
+    """A subscriber made before the play, and a `wimu record` that subscribes only once it
+    sees the player's topics in the graph: with --min-subscribers 2 the play starts when
+    both are matched on each topic, so the recorder, too, gets every message from the
+    first (with one subscriber awaited the play could start before the recorder is there)."""
+    from conftest import wait_recorded
+    bag = tmp_path / 'p.bag'
+    make_play_bag(bag)
+    out = tmp_path / 'rec.bag'
+    rec = wimu(['record', str(out), '--topics', '/a', '/b'], ros_env)
+    try:
+        wait_line(rec, 'stderr', 'recording to')
+        play, got = run_player_with_subscriber(ros_env, ['/a', '/b'], 27, [str(bag), '--min-subscribers', '2'],
+                                               wait=60)
+        stdout, stderr = play.communicate(timeout=60)
+        assert play.returncode == 0, stderr
+        assert 'short of' not in stderr, stderr
+        assert parse_counts(stdout) == {'/a': 21, '/b': 6, 'total': 27}
+        assert [p for _, p, _ in got['/a']] == list(range(21))
+        assert [p for _, p, _ in got['/b']] == [100 + k for k in range(6)]
+        assert wait_recorded(out, {'/a': 21, '/b': 6}, alive=lambda: rec.poll() is None) == {'/a': 21, '/b': 6}
+        rec.send_signal(signal.SIGINT)
+        rec.communicate(timeout=30)
+    finally:
+        if rec.poll() is None:
+            rec.kill()
+            rec.communicate()
+    assert rec.returncode == 0
+    with BagReader(out) as b:
+        assert [m.position[0] for _, _, _, m in b.messages(['/a'])] == list(range(21))
+        assert [m.position[0] for _, _, _, m in b.messages(['/b'])] == [100 + k for k in range(6)]
+
+
+def test_play_names_the_topics_short_of_min_subscribers_at_the_timeout(tmp_path, ros_env):
+    """Two subscriptions awaited, one there: after --wait-for-subscribers the play starts
+    anyway (exit 0, as at the timeout of one awaited subscriber) with one line naming each
+    topic short of them and its count, also with --quiet."""
+    bag = tmp_path / 'p.bag'
+    make_play_bag(bag)
+    play, got = run_player_with_subscriber(ros_env, ['/a', '/b'], 27, [str(bag), '--min-subscribers', '2',
+                                                                       '--quiet'], wait=3)
+    stdout, stderr = play.communicate(timeout=60)
+    assert play.returncode == 0, stderr
+    assert stderr.splitlines() == ['wimu play: 2 topic(s) short of 2 subscriber(s) after 3 s, starting anyway: '
+                                   '/a (1 of 2), /b (1 of 2)'], stderr
+    assert parse_counts(stdout) == {'/a': 21, '/b': 6, 'total': 27}
+    assert [p for _, p, _ in got['/a']] == list(range(21))
+    # a count to wait for needs the time to wait: refused in one line, exit 2
+    proc = subprocess.run([sys.executable, '-m', 'wimu_ros.cli', 'play', str(bag), '--min-subscribers', '2'],
+                          env=ros_env, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and proc.stderr.strip().splitlines() == [
+        'wimu play: error: argument --min-subscribers: needs --wait-for-subscribers S (how long to wait for them)']
+    proc = subprocess.run([sys.executable, '-m', 'wimu_ros.cli', 'play', str(bag), '--min-subscribers', '0',
+                           '--wait-for-subscribers', '1'], env=ros_env, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "argument --min-subscribers: '0' is not allowed" in proc.stderr, proc.stderr
 
 
 def test_play_rejects_bad_input(tmp_path, ros_env):

@@ -19,7 +19,7 @@ import pytest
 import yaml
 from scipy.spatial.transform import Rotation
 
-from conftest import REPO, run_cli
+from conftest import REPO, run_cli, seen_by
 from wimu_ros.bag.reader import BagReader
 from wimu_ros.bag import writer as wr
 from wimu_ros.core import chain as core_chain
@@ -292,9 +292,12 @@ def test_live_node_captures_the_hand_mounting_as_wimu_process(hand_session, tmp_
         wait(lambda: node.count_publishers('/arm/joint_states') >= 1
              and node.count_subscribers('/wimu/hand/imu/data') >= 1
              and node.count_subscribers('/wimu/hand/imu/data_raw') >= 1, 'the nodes did not come up')
+        # the joint_angles node's writer matched this node's reader; the played topics' one
+        # subscriber is the orientation node
+        seen_by(node, '/wimu_joint_angles', timeout=120.0, alive=lambda: all(p.poll() is None for p in procs))
         play_log = tmp_path / 'play.log'
         play = subprocess.Popen([sys.executable, '-m', 'wimu_ros.cli', 'play', str(bag), '--rate', '4',
-                                 '--topics', '/wimu/*', '--wait-for-subscribers', '60', '--delay', '2.5'],
+                                 '--topics', '/wimu/*', '--wait-for-subscribers', '120', '--min-subscribers', '1'],
                                 env=ros_env, cwd=str(REPO), stdout=subprocess.DEVNULL, stderr=open(play_log, 'w'))
         wait(lambda: play.poll() is not None, 'wimu play did not end', timeout=300)
         assert play.returncode == 0, play_log.read_text()

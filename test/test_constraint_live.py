@@ -85,7 +85,8 @@ def test_live_elbow_constraint_equals_offline(tmp_path, ros_env, case):
                 wanted.discard(line.split()[1])
         assert not wanted, wanted
         play = subprocess.run([sys.executable, '-m', 'wimu_ros.cli', 'play', str(src), '--rate', '2',
-                               '--topics', '/wimu/*', '--wait-for-subscribers', '30', '--delay', '2.0'],
+                               # the played topics' one subscriber: the orientation node
+                               '--topics', '/wimu/*', '--wait-for-subscribers', '120', '--min-subscribers', '1'],
                               env=ros_env, capture_output=True, text=True, timeout=180)
         assert play.returncode == 0, play.stderr
         # every output the asserts below need, then nothing more (a loaded machine works

@@ -70,15 +70,17 @@ class Player:
     def topics(self) -> list[str]:
         return sorted(self._pubs)
 
-    def missing_subscribers(self) -> list[str]:
-        """Topics nobody subscribes to (yet)."""
-        return [t for t, p in sorted(self._pubs.items()) if p.get_subscription_count() == 0]
+    def short_of_subscribers(self, least: int = 1) -> dict[str, int]:
+        """Topics with fewer than ``least`` matched subscriptions (yet): topic -> how many."""
+        counts = {t: p.get_subscription_count() for t, p in sorted(self._pubs.items())}
+        return {t: n for t, n in counts.items() if n < least}
 
-    def wait_for_subscribers(self, timeout: float, stop: threading.Event) -> bool:
-        """Wait until every publisher has a subscriber (or timeout); True if all have."""
+    def wait_for_subscribers(self, timeout: float, stop: threading.Event, least: int = 1) -> bool:
+        """Wait until every publisher has at least ``least`` matched subscriptions (or
+        timeout); True if all have."""
         end = time.monotonic() + timeout
         while not stop.is_set():
-            if not self.missing_subscribers():
+            if not self.short_of_subscribers(least):
                 return True
             if time.monotonic() >= end:
                 return False
@@ -133,12 +135,14 @@ def play(path: str | Path, patterns: Sequence[str] | None = None, rate: float = 
          loop: bool = False, start_offset: float = 0.0, clock: bool = False,
          wait_for_subscribers: float = 0.0, delay: float = 0.0,
          stop: threading.Event | None = None,
-         log: Callable[[str], None] | None = None) -> dict[str, int]:
+         log: Callable[[str], None] | None = None, min_subscribers: int = 1,
+         warn: Callable[[str], None] | None = None) -> dict[str, int]:
     """Play a bag (repeatedly with ``loop``) until it ends or ``stop`` is set.
 
-    ``wait_for_subscribers``: wait up to that many seconds for every topic to
-    have a subscriber before starting; ``delay``: then wait that many seconds more
-    (time for recorders to discover the topics). Returns messages published per topic.
+    ``wait_for_subscribers``: wait up to that many seconds for every topic to have
+    ``min_subscribers`` matched subscriptions before starting (at the timeout ``warn``
+    names the topics short of them, with their counts, and the play starts anyway);
+    ``delay``: then wait that many seconds more. Returns messages published per topic.
     """
     stop = stop or threading.Event()
     context = rclpy.Context()
@@ -150,10 +154,13 @@ def play(path: str | Path, patterns: Sequence[str] | None = None, rate: float = 
             if not player.topics:
                 raise ValueError(f'{path}: no playable topic matches {list(patterns or [])}')
             if wait_for_subscribers > 0 and not player.wait_for_subscribers(
-                    wait_for_subscribers, stop):
-                if log:
-                    log('starting without subscribers on: '
-                        + ', '.join(player.missing_subscribers()))
+                    wait_for_subscribers, stop, min_subscribers):
+                short = player.short_of_subscribers(min_subscribers)
+                if short:
+                    (warn or log or (lambda text: None))(
+                        f'wimu play: {len(short)} topic(s) short of {min_subscribers} subscriber(s) after '
+                        f'{wait_for_subscribers:g} s, starting anyway: '
+                        + ', '.join(f'{t} ({n} of {min_subscribers})' for t, n in short.items()))
             if delay > 0:
                 stop.wait(delay)
             while not stop.is_set():

@@ -24,11 +24,16 @@ def register(subparsers: argparse._SubParsersAction, name: str, help_text: str
 def run(args: argparse.Namespace) -> int:
     from wimu_ros.bag.player import play
 
+    if args.min_subscribers > 1 and not args.wait_for_subscribers:
+        print('wimu play: error: argument --min-subscribers: needs --wait-for-subscribers S '
+              '(how long to wait for them)', file=sys.stderr)
+        return 2
     log = stderr_log(args.quiet)
     with stop_on_signals() as stop:
         try:
             counts = play(args.bag, args.topics, args.rate, args.loop, args.start_offset,
-                          args.clock, args.wait_for_subscribers, args.delay, stop, log)
+                          args.clock, args.wait_for_subscribers, args.delay, stop, log,
+                          min_subscribers=args.min_subscribers, warn=stderr_log(False))
         except (OSError, ValueError) as exc:
             print(f'wimu play: {exc}', file=sys.stderr)
             return 1

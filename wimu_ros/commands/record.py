@@ -15,8 +15,9 @@ def register(subparsers: argparse._SubParsersAction, name: str, help_text: str
         name, help=help_text, description=(
             'Record topics to a rosbag2 bag from raw subscriptions (nothing is re-serialised). '
             'Topics are looked for again every 0.1 s, so late publishers are recorded too; start '
-            'the recorder first and give `wimu play` --wait-for-subscribers or --delay 1 so the '
-            'first messages are not sent before the subscriptions match. '
+            'the recorder first and give `wimu play` --wait-for-subscribers (with --min-subscribers N when '
+            'nodes read the played topics too: the recorder and the nodes) so the first messages are not '
+            'sent before the subscriptions match. '
             'Ctrl-C or SIGTERM closes the bag cleanly and prints the counts per topic. What is '
             'written is committed every 0.5 s: a recorder killed outright (SIGKILL, power cut) '
             'loses at most that (and the last 0.05 s, not yet handed to the bag); run `wimu reindex OUT` '

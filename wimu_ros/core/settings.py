@@ -723,11 +723,17 @@ class PlaySettings(Settings):
                           metavar='PATTERN')
     clock: bool = setting(False, 'publish the bag time on /clock (for use_sim_time)')
     wait_for_subscribers: float = setting(
-        0.0, 'wait up to S seconds for every topic to have a subscriber (give a `wimu record` started first '
-        '5 s: without it, the first messages go out before its subscriptions match and are lost)',
+        0.0, 'wait up to S seconds for every topic to have a subscriber (--min-subscribers of them; give a '
+        '`wimu record` started first 5 s: without it, the first messages go out before its subscriptions '
+        'match and are lost)',
         limit=limits.NON_NEGATIVE_S, metavar='S')
+    min_subscribers: int = setting(
+        1, 'with --wait-for-subscribers: wait for at least N matched subscriptions on every topic (the nodes '
+        'that read it and a `wimu record` recording it: the recorder subscribes only once it sees the topics, '
+        'after the nodes alone could let the play start); at the timeout the topics short of N are named',
+        limit=Limit(1, 10 ** 4, integer=True), metavar='N')
     delay: float = setting(0.0, 'wait S seconds after creating the publishers (and any subscriber wait), '
-                           'e.g. for recorders to discover the topics', limit=limits.NON_NEGATIVE_S, metavar='S')
+                           'a fixed pause (to wait for subscribers, --min-subscribers)', limit=limits.NON_NEGATIVE_S, metavar='S')
     quiet: bool = setting(False, 'no log lines on stderr')
 
 
