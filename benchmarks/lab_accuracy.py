@@ -46,6 +46,16 @@ Modes (``MODES``, rows of the table):
   posture held before any motion is captured in the right relative heading (causal; the
   smoothed offsets reach back to the start by themselves).
 
+With a trunk sensor (scenarios ``trunk``, ``trunk_disturbed``): ``6D+trunk ball+elbow true
+axes+mounting`` (the arm hung from the trunk by the ``ball`` joint, ``--constraint
+/wimu/trunk:/wimu/upper_arm:ball`` before the elbow's, the true mountings), the same
+``combined`` and ``--smooth``, and ``6D+trunk ball+elbow true axes + start posture`` (the true
+elbow axes in the mounting file, the start posture known: the capture lines the arm up with
+the axes and aligns the trunk in that heading, so the arm's heading against the trunk is the
+start posture's). The tables of these scenarios end with the true field's azimuth at the
+upper arm minus at the sternum (``field_heading_difference``): the heading error a relative
+magnetometer heading makes, during the held start posture and over the scored span.
+
 A held posture alone (no axes) does not work in the magnetometer-free frames: the
 root's 6D heading frame is not north, so the posture's heading is unknown and the
 captured mountings are off by a turn about the vertical (20-70 deg errors, measured);
@@ -148,6 +158,7 @@ MODES = (
     Mode('6D+trunk ball+elbow true axes+mounting', 'true', mounting='truth', trunk_ball=True),
     Mode('combined trunk ball+elbow true axes+mounting', 'true', 'combined', mounting='truth', trunk_ball=True),
     Mode('6D+trunk ball+elbow, smooth', 'true', smooth=True, mounting='truth', trunk_ball=True),
+    Mode('6D+trunk ball+elbow true axes + start posture', 'true', mounting='axes+posture', trunk_ball=True),
     Mode('6D+elbow self-cal + start posture', 'axes', mounting='axes+posture', needs=_AXES + _SAVE,
          arm_only_elbow=True),
     Mode('combined self-cal + start posture', 'axes', 'combined', mounting='axes+posture', needs=_AXES + _SAVE,
@@ -214,6 +225,12 @@ def options(mode: Mode, session: simulate.Session, work: Path) -> ProcessOptions
     elif mode.constraint == 'true':
         axes = session.joint_axes()['elbow']
         kw['constraints'] = [f'{ELBOW}:{_axis_text(axes["upper_arm"])}:{_axis_text(axes["forearm"])}']
+        if mode.mounting == 'axes+posture':  # the true axes in the file, the zeros from the posture
+            path = work / 'true_axes_mounting.yaml'
+            core_mounting.save_joint_axes(path, [core_mounting.JointAxes(
+                'elbow', 'elbow', ('upper_arm', 'forearm'), np.asarray(axes['upper_arm'], float),
+                np.asarray(axes['forearm'], float))])
+            kw['mounting_file'] = str(path)
     if mode.trunk_ball:
         kw['constraints'] = [TRUNK_BALL, *kw['constraints']]
     kw['constraint_mode'] = mode.constraint_mode
@@ -228,6 +245,51 @@ def options(mode: Mode, session: simulate.Session, work: Path) -> ProcessOptions
         core_mounting.save(m, path)
         kw['mounting_file'] = str(path)
     return ProcessOptions(**kw)
+
+
+def field_heading_difference(session: simulate.Session, a: str = 'trunk', b: str = 'upper_arm') -> np.ndarray:
+    """Per sample (deg): the azimuth of the true horizontal field at sensor ``b``'s place minus
+    at sensor ``a``'s (the simulator's ``LabField`` at each sensor; 0 in a uniform field). A
+    relative magnetometer heading (the ``ball`` joint) turns ``b`` by this much against ``a``."""
+    az = {}
+    for name in (a, b):
+        s = next(x for x in session.sensors if x.name == name)
+        si = session.truth_si[s.node_id]
+        B = np.einsum('nij,nj->ni', si.R, si.mag)  # ENU
+        az[name] = np.arctan2(B[:, 0], B[:, 1])
+    return np.degrees(np.angle(np.exp(1j * (az[b] - az[a]))))
+
+
+def field_summary(session: simulate.Session) -> dict:
+    """``field_heading_difference`` during the held start posture (mean) and over the scored
+    span (mean, median, 5 and 95 %), deg."""
+    d, t = field_heading_difference(session), session.t
+    start = d[(t >= POSTURE_WINDOW[0]) & (t < POSTURE_WINDOW[1])]
+    scored = d[t >= SCORE_FROM]
+    return {'start_deg': float(np.mean(start)), 'scored_mean_deg': float(np.mean(scored)),
+            'scored_median_deg': float(np.median(scored)),
+            'scored_p5_deg': float(np.percentile(scored, 5)), 'scored_p95_deg': float(np.percentile(scored, 95))}
+
+
+def arm_heading_error(out_bag: Path, session: simulate.Session, a: str = 'trunk', b: str = 'upper_arm'
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """(t s, deg): how far the published orientation of sensor ``b`` is turned about the vertical
+    against sensor ``a``'s, beyond the truth (the heading error of the joint between them)."""
+    from scipy.spatial.transform import Rotation
+
+    q: dict[str, dict[int, list]] = {a: {}, b: {}}
+    with BagReader(out_bag) as bag:
+        for topic, _, _, m in bag.messages([f'/wimu/{a}/imu/data', f'/wimu/{b}/imu/data']):
+            k = round((wr.stamp_ns(m.header) * 1e-9 - DEFAULT_T0) * session.rate_hz)
+            o = m.orientation
+            q[topic.split('/')[2]][k] = [o.x, o.y, o.z, o.w]
+    ks = np.array(sorted(set(q[a]) & set(q[b])))
+    truth = session.truth()
+    yaw = []
+    for name in (a, b):
+        R = Rotation.from_quat([q[name][k] for k in ks.tolist()]).as_matrix() @ np.swapaxes(truth[name].R[ks], 1, 2)
+        yaw.append(np.arctan2(R[:, 1, 0] - R[:, 0, 1], R[:, 0, 0] + R[:, 1, 1]))
+    return session.t[ks], np.degrees(np.angle(np.exp(1j * (yaw[1] - yaw[0]))))
 
 
 def score(out_bag: Path, session: simulate.Session) -> tuple[list[float], list[float]]:
@@ -295,6 +357,9 @@ def run(seed: int = 1, quick: bool = False, scenarios=SCENARIOS, progress: Optio
                                 'std_deg': np.mean(stds, axis=0).tolist()}
         out['scenarios'][sc.name] = {'title': sc.title, 'soft_tissue_deg': sc.soft_tissue_deg, 'table': table,
                                      'runs': runs, 'not_run': missing}
+        if sc.trunk:  # what a relative magnetometer heading cannot see: the two sensors' own fields
+            out['scenarios'][sc.name]['field'] = [field_summary(lab_session(sc, PROTOCOL, sd, duration))
+                                                  for sd in seeds]
     out['targets'] = targets(out)
     return out
 
@@ -319,6 +384,10 @@ def targets(result: dict) -> list[dict]:
     s_ = cell('trunk', '9D posture', (0, 1, 2))
     out.append({'what': 'shoulder angles with a trunk sensor <= 2 deg RMSE (9D, posture)', 'value': s_,
                 'met': None if s_ is None else s_ <= 2.0})
+    for mode in ('6D+trunk ball+elbow true axes+mounting', '6D+trunk ball+elbow true axes + start posture'):
+        s_ = cell('trunk_disturbed', mode, (0, 1, 2))
+        out.append({'what': f'shoulder angles with a trunk sensor <= 2 deg RMSE, disturbed field ({mode})',
+                    'value': s_, 'met': None if s_ is None else s_ <= 2.0})
     return out
 
 
@@ -345,6 +414,12 @@ def format_tables(result: dict, markdown: bool = False) -> str:
             w = [max(len(str(r[i])) for r in [head] + rows) for i in range(len(head))]
             lines = [title] + ['  '.join(str(c).rjust(x) if i else str(c).ljust(x) for i, (c, x) in
                                          enumerate(zip(r, w))) for r in [head] + rows]
+        if sc.get('field'):
+            f = {k: round(float(np.mean([x[k] for x in sc['field']])), 1) + 0.0 for k in sc['field'][0]}  # no -0.0
+            lines += ['', f'true field azimuth at the upper arm minus at the sternum (mean over seeds): '
+                          f'{f["start_deg"]:.1f} deg during the held start posture, {f["scored_mean_deg"]:.1f} '
+                          f'(median {f["scored_median_deg"]:.1f}, 5-95 % {f["scored_p5_deg"]:.1f}..'
+                          f'{f["scored_p95_deg"]:.1f}) deg over the scored span']
         parts.append('\n'.join(lines) + '\n')
     for t in result['targets']:
         v = 'n/a' if t['value'] is None else f'{t["value"]:.2f} deg'
