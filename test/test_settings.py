@@ -254,3 +254,45 @@ def test_simulator_and_calibrate_nodes_start_with_the_config_file(ros_env, tmp_p
     # or, where /dev/ttyUSB0 exists, the closed input aborts: exit 1 either way
     assert calib.returncode == 1 and 'not allowed' not in calib.stderr, calib.stderr
     assert 'calibration failed' in calib.stderr or 'calibration aborted' in calib.stderr, calib.stderr
+
+
+@pytest.mark.parametrize('params, argv, window, heading_deg', [
+    ({}, [], None, 0.0),   # [0, 0]: no capture at start; the heading faced: 0 deg
+    ({'reference_window': [0, 0], 'reference_heading_deg': -45}, ['--reference-window', '0', '0',
+                                                                  '--reference-heading', '-45'], None, -45.0),
+    ({'reference_window': [0.5, 2.0], 'reference_heading_deg': 30}, ['--reference-window', '0.5', '2',
+                                                                     '--reference-heading', '30'], (0.5, 2.0), 30.0),
+    ({'reference_window': [0.0, 1.5], 'reference_heading_deg': 30.0, 'reference_estimate_heading': True},
+     ['--reference-window', '0', '1.5', '--reference-heading', '30', '--estimate-heading'], (0.0, 1.5), None),
+])
+def test_joint_angles_node_and_wimu_process_read_the_capture_settings_alike(rcl, params, argv, window,
+                                                                            heading_deg):
+    """reference_window [0, 0] is "no capture at start" and reference_estimate_heading
+    replaces reference_heading_deg by an estimate (None): the joint_angles node (its
+    parameters) and `wimu process` (its flags, ProcessOptions) get the same window and the
+    same posture from one rule (core.settings.JointSettings), whole numbers included."""
+    import math
+
+    from rclpy.parameter import Parameter
+
+    from wimu_ros.bag.processor import ProcessOptions
+    from wimu_ros.cli import build_parser
+    from wimu_ros.nodes.joint_angles import JointAnglesNode
+    overrides = [Parameter('definition', value='exact'), *(Parameter(k, value=v) for k, v in params.items())]
+    node = JointAnglesNode(context=rcl, parameter_overrides=overrides)
+    try:
+        live_window = None if node.alignment.window is None else (node.alignment.window.t0, node.alignment.window.t1)
+        live_heading = node.posture.heading
+        live_capture = None if node.alignment.window is None else node.alignment.window.posture.heading
+    finally:
+        node.destroy_node()
+    opts = S.from_args(ProcessOptions, build_parser().parse_args(['process', 'in', 'out', *argv]))
+    offline = opts.alignment()
+    assert live_window == opts.capture_window == window
+    assert (offline is None) == (window is None)   # (no mounting file: only a window asks for alignment)
+    want = None if heading_deg is None else math.radians(heading_deg)
+    assert live_heading == want
+    if window is not None:
+        assert (offline.window.t0, offline.window.t1) == window
+        assert live_capture == offline.window.posture.heading == want
+        assert node.posture == offline.window.posture

@@ -142,9 +142,8 @@ class ProcessOptions(Settings):
 
     @property
     def capture_window(self) -> tuple[float, float] | None:
-        """``reference_window`` as (t0, t1) s; None for [0, 0] (no capture)."""
-        w = self.reference_window
-        return (float(w[0]), float(w[1])) if w[1] else None
+        """``reference_window`` as (t0, t1) s; None for [0, 0] (``JointSettings.capture_window``)."""
+        return self.stage(JointSettings).capture_window
 
     def sensor_map(self) -> dict[int, str]:
         """{node id: name} of ``sensors`` (the decoded packets' sensors)."""
@@ -166,12 +165,10 @@ class ProcessOptions(Settings):
             raise ValueError('save_mounting needs a reference window to capture the mounting from')
         if not self.mounting_file and window is None:
             return None
-        heading = None if self.reference_estimate_heading else self.reference_heading_deg
         chain = chain or self.chain_model()
         core_mounting.check_posture_setting(chain, self.reference_posture_deg)
         return core_mounting.make_alignment(
-            self.resolved_definition(), chain,
-            core_mounting.Posture.from_degrees(self.reference_posture_deg, heading),
+            self.resolved_definition(), chain, core_mounting.Posture.of_settings(self.stage(JointSettings)),
             self.reference_max_motion_deg, window, self.mounting_file or None)
 
 

@@ -168,6 +168,12 @@ class Posture:
         return cls(tuple(math.radians(float(a)) for a in angles_deg),
                    None if heading_deg is None else math.radians(float(heading_deg)))
 
+    @classmethod
+    def of_settings(cls, joints: Any) -> 'Posture':
+        """The posture of the joint stage's settings (``core.settings.JointSettings``:
+        ``reference_posture_deg`` and its ``capture_heading_deg``)."""
+        return cls.from_degrees(joints.reference_posture_deg, joints.capture_heading_deg)
+
     def for_chain(self, chain: Chain) -> 'Posture':
         """This posture for ``chain``: all zeros of any length is the chain's zero posture;
         other angles must be one per joint angle of the chain (MountingError otherwise)."""

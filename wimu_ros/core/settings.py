@@ -532,6 +532,19 @@ class JointSettings(Settings):
         MAX_MOTION_DEG, 'refuse a capture when a sensor moved more than this (RMS, deg)',
         limit=limits.MOTION_DEG, flag='--max-motion', metavar='DEG')
 
+    @property
+    def capture_window(self) -> Optional[tuple[float, float]]:
+        """``reference_window`` as (t0, t1) s; None for [0, 0] (no capture at start). The
+        joint_angles node and ``wimu process`` (``ProcessOptions``) read it here."""
+        w = self.reference_window
+        return (float(w[0]), float(w[1])) if w[1] else None
+
+    @property
+    def capture_heading_deg(self) -> Optional[float]:
+        """The subject's heading during a capture (deg): ``reference_heading_deg``, None
+        with ``reference_estimate_heading`` (estimated from the sensors)."""
+        return None if self.reference_estimate_heading else float(self.reference_heading_deg)
+
 
 @dataclasses.dataclass(frozen=True)
 class ProcessSettings(Settings):

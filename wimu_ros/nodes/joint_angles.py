@@ -117,10 +117,10 @@ class JointAnglesNode(Node):
         core_mounting.scipy_rotation()  # imported now: a capture must not stall the callbacks for it
         core_mounting.check_posture_setting(self.chain, cfg['reference_posture_deg'],
                                             "parameter 'reference_posture_deg'")
-        heading = None if cfg['reference_estimate_heading'] else float(cfg['reference_heading_deg'])
-        self.posture = core_mounting.Posture.from_degrees(cfg['reference_posture_deg'], heading)
+        joints = JointSettings.from_values(cfg)   # the rules of wimu process's too (core.settings)
+        self.posture = core_mounting.Posture.of_settings(joints)
         self.max_motion_deg = float(cfg['reference_max_motion_deg'])
-        window = tuple(cfg['reference_window']) if cfg['reference_window'][1] else None
+        window = joints.capture_window
         file_there = bool(self.mounting_file) and Path(self.mounting_file).exists()
         if self.definition == 'paper' and (file_there or window):
             raise ParameterValueError("mounting alignment ('mounting_file', 'reference_window') needs "
