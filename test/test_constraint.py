@@ -124,6 +124,37 @@ def test_elbow_offset_is_exact_and_needs_motion():
     assert still.confidence < 1e-12 and math.isfinite(still.delta)
 
 
+def test_elbow_offsets_of_many_windows_are_each_windows_own():
+    """``elbow_offsets`` (the bulk form of ``wimu process``) gives each window what
+    ``elbow_offset`` gives it alone, bit for bit, and each window's own heading: windows of
+    another offset each, overlapping, of 0-2 pairs and a still one."""
+    ch = sc.make_chain('elbow', duration=30.0, rate_hz=10.0, seed=7, gyro_bias_deg=0.0)
+    fa = np.einsum('nij,j->ni', ch.R_a, ch.axis_a)
+    pb = np.einsum('nij,j->ni', ch.R_b, ch.axis_b)
+    deltas = np.linspace(-3.0, 3.0, len(fa) // 40)
+    pb_turned = pb.copy()
+    for k, d in enumerate(deltas):  # 4 s at each offset
+        pb_turned[40 * k:40 * k + 40] = Rotation.from_rotvec([0, 0, -d]).apply(pb[40 * k:40 * k + 40])
+    fa[260:300], pb_turned[260:300] = fa[260], pb_turned[260]  # still
+    bounds = [(40 * k, 40 * k + 40) for k in range(len(deltas))] + [(5, 85), (100, 100), (7, 8), (9, 11), (260, 300)]
+    many = cs.elbow_offsets(fa, pb_turned, bounds)
+    for (a, b), est in zip(bounds, many):
+        assert dataclasses.astuple(est) == dataclasses.astuple(cs.elbow_offset(fa[a:b], pb_turned[a:b]))
+        assert est.n == b - a
+    for k, d in enumerate(deltas):
+        if not 260 <= 40 * k < 300:
+            assert abs(cs.wrap(many[k].delta - d)) < 1e-6 and many[k].confidence > 0.3, (k, d, many[k])
+    assert many[-1].confidence < 1e-9 and many[-4].confidence == 0.0 and many[-3].n == 1
+
+
+def test_rotate_cols_is_rotate_row_by_row():
+    q = Rotation.random(500, random_state=8).as_quat()
+    for v in ((0.0, 1.0, 0.0), (0.6, -0.8, 0.0), (0.2, 0.3, -0.93)):
+        want = [cs.rotate(tuple(r), v) for r in q.tolist()]
+        assert cs._rotate_cols(q, v).tolist() == [list(w) for w in want]
+        assert np.allclose(cs._rotate_cols(q, v), Rotation.from_quat(q).apply(v), atol=1e-12)
+
+
 # -- whole chains ------------------------------------------------------------------------------
 
 @pytest.mark.parametrize('kind', ['hinge', 'elbow'])

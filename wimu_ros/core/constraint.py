@@ -301,6 +301,18 @@ def rotate_rows(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     return v + w * t + np.cross(qv, t)
 
 
+def _rotate_cols(q: np.ndarray, v: Sequence[float]) -> np.ndarray:
+    """``rotate`` of each row of q (n, 4) by the one vector v: its operations column-wise
+    (the same numbers as ``rotate`` row by row)."""
+    x, y, z, w = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    vx, vy, vz = v
+    tx = 2.0 * (y * vz - z * vy)
+    ty = 2.0 * (z * vx - x * vz)
+    tz = 2.0 * (x * vy - y * vx)
+    return np.stack([vx + w * tx + (y * tz - z * ty), vy + w * ty + (z * tx - x * tz),
+                     vz + w * tz + (x * ty - y * tx)], axis=1)
+
+
 def turn_z(q: Sequence[float], angle: float) -> tuple[float, float, float, float]:
     """Rz(angle) (x) q, quaternions (x, y, z, w)."""
     s, c = math.sin(0.5 * angle), math.cos(0.5 * angle)
@@ -356,45 +368,71 @@ def elbow_offset(fa: np.ndarray, pb: np.ndarray) -> WindowEstimate:
     """delta keeping fa . Rz(delta) pb constant over the window (module docstring).
 
     fa: flexion axis in world (A's frame), pb: pronation axis in world (B's frame), (n, 3)."""
+    fa = np.asarray(fa, float)
+    return elbow_offsets(fa, pb, [(0, len(fa))])[0]
+
+
+def elbow_offsets(fa: np.ndarray, pb: np.ndarray, bounds: Sequence[tuple[int, int]]) -> list[WindowEstimate]:
+    """``elbow_offset`` of each window ``fa[a:b]``, ``pb[a:b]`` ((a, b) in ``bounds``): the
+    same numbers, the grid search of all windows at once."""
     fa, pb = np.asarray(fa, float), np.asarray(pb, float)
-    n = len(fa)
-    if n < 2:
-        return WindowEstimate(0.0, 0.0, 0.0, n)
-    P = fa[:, 0] * pb[:, 0] + fa[:, 1] * pb[:, 1]
-    Q = fa[:, 1] * pb[:, 0] - fa[:, 0] * pb[:, 1]
-    Z = fa[:, 2] * pb[:, 2]
+    P_all = fa[:, 0] * pb[:, 0] + fa[:, 1] * pb[:, 1]
+    Q_all = fa[:, 1] * pb[:, 0] - fa[:, 0] * pb[:, 1]
+    Z_all = fa[:, 2] * pb[:, 2]
     add = np.add.reduce  # x.mean() is add.reduce(x) / n
-    P, Q, Z = P - add(P) / n, Q - add(Q) / n, Z - add(Z) / n
-    cpp, cqq, cpq = float(P @ P) / n, float(Q @ Q) / n, float(P @ Q) / n
-    cpz, cqz, czz = float(P @ Z) / n, float(Q @ Z) / n, float(Z @ Z) / n
-
-    def g(c, s):
-        return c * c * cpp + s * s * cqq + 2 * c * s * cpq + 2 * c * cpz + 2 * s * cqz + czz
-
-    cost = _G_CC * cpp + _G_SS * cqq + _G_2CS * cpq + _G_2C * cpz + _G_2S * cqz + czz  # g(_GC, _GS)
-    k = int(np.argmin(cost))
-    d = float(_GRID[k])
-    for _ in range(4):  # Newton on g(delta)
+    out: list = [None] * len(bounds)
+    use, mom = [], []
+    for w, (a, b) in enumerate(bounds):
+        n = b - a
+        if n < 2:
+            out[w] = WindowEstimate(0.0, 0.0, 0.0, n)
+            continue
+        P, Q, Z = P_all[a:b], Q_all[a:b], Z_all[a:b]
+        P, Q, Z = P - add(P) / n, Q - add(Q) / n, Z - add(Z) / n
+        use.append(w)
+        mom.append((float(P @ P) / n, float(Q @ Q) / n, float(P @ Q) / n,
+                    float(P @ Z) / n, float(Q @ Z) / n, float(Z @ Z) / n))
+    if not use:
+        return out
+    m = np.array(mom)
+    ks, minima = [], []
+    for c0 in range(0, len(m), 256):  # the grid a few hundred windows at a time (in cache)
+        cpp_, cqq_, cpq_, cpz_, cqz_, czz_ = (m[c0:c0 + 256, k:k + 1] for k in range(6))
+        cost = _G_CC * cpp_ + _G_SS * cqq_ + _G_2CS * cpq_ + _G_2C * cpz_ + _G_2S * cqz_ + czz_  # g(_GC, _GS)
+        ks += np.argmin(cost, axis=1).tolist()
+        # the cost's local minima (np.roll by 1, -1 along the grid): window, grid index, cost
+        left = np.concatenate((cost[:, -1:], cost[:, :-1]), axis=1)
+        right = np.concatenate((cost[:, 1:], cost[:, :1]), axis=1)
+        rows, cols = np.nonzero((cost <= left) & (cost <= right))
+        minima.append((rows + c0, cols, cost[rows, cols]))
+    ds = []
+    for (cpp, cqq, cpq, cpz, cqz, czz), k in zip(mom, ks):
+        d = float(_GRID[k])
+        for _ in range(4):  # Newton on g(delta)
+            c, s = math.cos(d), math.sin(d)
+            g1 = 2 * (c * s * (cqq - cpp) + (c * c - s * s) * cpq - s * cpz + c * cqz)
+            g2 = 2 * ((c * c - s * s) * (cqq - cpp) - 4 * c * s * cpq - c * cpz - s * cqz)
+            if g2 <= 0:
+                break
+            step = -g1 / g2
+            d += max(-0.02, min(0.02, step))
+        ds.append(d)
+    # a second local minimum of the cost far from d (every window has one minimum at least)
+    rows, cols, val = (np.concatenate(x) for x in zip(*minima))
+    far = np.abs(_wrap(_GRID[cols] - np.array(ds)[rows])) > math.radians(20)
+    starts = np.flatnonzero(np.r_[True, rows[1:] != rows[:-1]])
+    any_far = np.logical_or.reduceat(far, starts).tolist()
+    g2nds = np.minimum.reduceat(np.where(far, val, np.inf), starts).tolist()
+    for w, (cpp, cqq, cpq, cpz, cqz, czz), d, f, g2nd in zip(use, mom, ds, any_far, g2nds):
         c, s = math.cos(d), math.sin(d)
-        g1 = 2 * (c * s * (cqq - cpp) + (c * c - s * s) * cpq - s * cpz + c * cqz)
-        g2 = 2 * ((c * c - s * s) * (cqq - cpp) - 4 * c * s * cpq - c * cpz - s * cqz)
-        if g2 <= 0:
-            break
-        step = -g1 / g2
-        d += max(-0.02, min(0.02, step))
-    c, s = math.cos(d), math.sin(d)
-    g_best = max(0.0, g(c, s))
-    sens = math.sqrt(max(0.0, s * s * cpp + c * c * cqq - 2 * c * s * cpq))
-    # a second local minimum of the cost far from d
-    left, right = np.concatenate((cost[-1:], cost[:-1])), np.concatenate((cost[1:], cost[:1]))  # np.roll by 1, -1
-    minima = np.flatnonzero((cost <= left) & (cost <= right))
-    far = [m for m in minima if abs(wrap(float(_GRID[m]) - d)) > math.radians(20)]
-    amb = 1.0
-    if far and sens > 0:
-        g2nd = float(min(cost[m] for m in far))
-        amb = min(1.0, max(0.0, g2nd - g_best) / (sens * sens * ELBOW_SEPARATION ** 2))
-    conf = min(1.0, sens / ELBOW_FULL_SENSITIVITY) * amb
-    return WindowEstimate(wrap(d), conf, math.sqrt(g_best), n)
+        g_best = max(0.0, c * c * cpp + s * s * cqq + 2 * c * s * cpq + 2 * c * cpz + 2 * s * cqz + czz)
+        sens = math.sqrt(max(0.0, s * s * cpp + c * c * cqq - 2 * c * s * cpq))
+        amb = 1.0
+        if f and sens > 0:
+            amb = min(1.0, max(0.0, g2nd - g_best) / (sens * sens * ELBOW_SEPARATION ** 2))
+        conf = min(1.0, sens / ELBOW_FULL_SENSITIVITY) * amb
+        out[w] = WindowEstimate(wrap(d), conf, math.sqrt(g_best), bounds[w][1] - bounds[w][0])
+    return out
 
 
 @dataclass
@@ -632,6 +670,59 @@ class JointEstimator:
             self.next_est = t + (s.period if t - self.t_first >= window else 0.25 * s.period)
             self._estimate(t)
 
+    def _takes(self, ts: list) -> list[int]:
+        """``add``'s take rule over increasing child stamps ``ts`` (a joint with its axes,
+        magnetometer-free): the positions of the pairs it takes; ``next_take`` after them."""
+        out, nt, step = [], self.next_take, 1.0 / self.s.data_rate
+        if not ts:
+            return out
+        st = np.array(ts)
+        after = np.searchsorted(st, st + step, 'left').tolist()  # the first not before each one's next_take
+        i, n = (0 if nt is None else bisect_left(ts, nt)), len(ts)
+        while i < n:
+            out.append(i)
+            i = after[i]
+        if out:
+            self.next_take = ts[out[-1]] + step
+        return out
+
+    def _add_bulk(self, t: np.ndarray, q_a: np.ndarray, q_b: np.ndarray) -> list[tuple[int, tuple]]:
+        """``add`` of the pairs it takes (stamps ``t``, increasing; 6D quaternions (n, 4)) at
+        once, for a magnetometer-free hinge or elbow with its axes: the pairs' window kept,
+        (position, window) of every window estimate due (``_estimate``'s ``window``, the same
+        numbers as ``window_estimate(pairs)`` then), for the caller to apply in stamp order."""
+        if not len(t):
+            return []
+        s = self.s
+        window = s.hinge_window if self.spec.kind == 'hinge' else s.window
+        old = list(self.pairs)
+        ts = np.concatenate([np.array([p[0] for p in old], dtype=float), t])
+        va = np.concatenate([np.array([p[1] for p in old], dtype=float).reshape(-1, 3),
+                             _rotate_cols(q_a, self.axis_a)])
+        vb = np.concatenate([np.array([p[2] for p in old], dtype=float).reshape(-1, 3),
+                             _rotate_cols(q_b, self.axis_b)])
+        # the first pair left in the window after each add (``add`` drops those at or before t - window)
+        lo = np.searchsorted(ts, t - window, 'right').tolist()
+        due, bounds = [], []
+        ne, tf = self.next_est, self.t_first
+        for k, tk in enumerate(t.tolist()):
+            if ne is None:
+                ne, tf = tk + s.min_window, tk
+            if tk >= ne:
+                ne = tk + (s.period if tk - tf >= window else 0.25 * s.period)
+                due.append((k, tk))
+                bounds.append((lo[k], len(old) + k + 1))
+        self.next_est, self.t_first = ne, tf
+        if self.spec.kind == 'hinge':
+            ests = [hinge_offset(va[a:b], vb[a:b]) for a, b in bounds]
+        else:
+            ests = elbow_offsets(va, vb, bounds)
+        out = [(k, (e, 'constraint', float(ts[a]), tk)) for (k, tk), (a, _), e in zip(due, bounds, ests)]
+        a = lo[-1]
+        self.pairs = deque(zip(ts[a:].tolist(), map(tuple, va[a:].tolist()), map(tuple, vb[a:].tolist()),
+                               [None] * (len(ts) - a)))
+        return out
+
     def window_estimate(self, pairs: Sequence[tuple]) -> tuple[WindowEstimate, str]:
         """The estimate of one window of pairs and its source: the constraint; in combined
         mode, where the constraint does not observe the offset (confidence below
@@ -667,10 +758,17 @@ class JointEstimator:
         dt = max(0.0, min(t - self.t_ref, self.s.max_extrapolate))
         return wrap(self.delta + self.rate * dt)
 
-    def _estimate(self, t: float) -> None:
+    def _estimate(self, t: float, window: Optional[tuple] = None) -> None:
+        """The window estimate at pair stamp t and its use. ``window``: (estimate, source,
+        first and last pair stamp) of the window computed by the caller (``ChainCorrector``
+        in bulk, from the same pairs); None: from ``pairs``."""
         s, st = self.s, self.status
-        est, source = self.window_estimate(self.pairs)
-        tm = 0.5 * (self.pairs[0][0] + self.pairs[-1][0])  # the window's centre
+        if window is None:
+            est, source = self.window_estimate(self.pairs)
+            t0, t1 = self.pairs[0][0], self.pairs[-1][0]
+        else:
+            est, source, t0, t1 = window
+        tm = 0.5 * (t0 + t1)  # the window's centre
         self.estimates.append((tm, est.delta, est.confidence))
         st.confidence = est.confidence
         good = self.good
@@ -721,7 +819,7 @@ class JointEstimator:
                 st.message = (f'too little motion to observe the heading (confidence {est.confidence:.2f} '
                               f'< {s.min_confidence}); keeping the last good offset')
             if self._low_start is None:
-                self._low_start = self.pairs[0][0] if self.n_good == 0 else t
+                self._low_start = t0 if self.n_good == 0 else t
         if not (math.isfinite(self.delta) and math.isfinite(self.rate)):  # never: the published value stays finite
             self.delta, self.rate = 0.0, 0.0
         st.delta = self.offset_at(t)
@@ -951,8 +1049,9 @@ class ChainCorrector:
         if (self.mode != 'magfree' or self.mag_prefixes or self.holding or not len(rows)
                 or any(v is None for v in self.last_pushed.values())
                 or any(not j.has_axes or j.no_gyro or j._axes_job is not None for j in self.joints.values())
-                or any(len(q) > self.s.max_queue for q in self.queues.values())):
-            return None
+                or any(len(q) > self.s.max_queue for q in self.queues.values())
+                or min(self.s.window, self.s.hinge_window) < 0.5 / self.s.data_rate):
+            return None  # (a window that short: ``add``'s clock check could fire on pairs not taken)
         queued = [e for q in self.queues.values() for e in q]
         if any(not (isinstance(e[7], tuple) and len(e[7]) == 2 and isinstance(e[7][0], dict)) or not e[6]
                for e in queued):
@@ -1012,38 +1111,33 @@ class ChainCorrector:
         q6 = rows.column('quat6d')
         stamps = rows.stamp
         pos = {r: np.flatnonzero(rows.rank == r) for r in range(len(self.prefixes))}
-        # the joints' adds (the pairs they take) in stamp order, each joint's state after each
+        # each joint's adds (the pairs it takes) at once, then the window estimates of all joints
+        # in stamp order (the diagnostics after each show every joint's state); each joint's
+        # state after each estimate (an add without one changes none of it)
         snaps: dict[str, list] = {}
-        cand = {}
+        events = []
         for c, j in self.joints.items():
             snaps[c] = [(-1, j.n_good, j.delta, j.rate, j.t_ref)]
-            rc, ra = pos[self.rank[c]], pos[self.rank[j.spec.parent]]
+            a = j.spec.parent
+            rc, ra = pos[self.rank[c]], pos[self.rank[a]]
             # the newest parent row before each child row (-1: the one before these rows)
             par = np.searchsorted(ra, rc, 'left') - 1
-            have = (par >= 0) | (self.latest[j.spec.parent] is not None)
-            cand[c] = (rc[have], par[have], stamps[rc[have]].tolist(), 0)
-        while True:
-            best, best_pos = None, None
-            for c, j in self.joints.items():
-                rc, par, ts, i = cand[c]
-                if i < len(ts) and j.next_take is not None and ts[i] < j.next_take:
-                    i = bisect_left(ts, j.next_take, i)
-                    cand[c] = (rc, par, ts, i)
-                if i < len(ts) and (best_pos is None or rc[i] < best_pos):
-                    best, best_pos = c, rc[i]
-            if best is None:
-                break
-            c, j = best, self.joints[best]
-            rc, par, ts, i = cand[c]
-            a = j.spec.parent
-            q_a = tuple(q6[pos[self.rank[a]][par[i]]].tolist()) if par[i] >= 0 else self.latest[a][0]
-            self.last_stamp = self._now = ts[i]
-            n_est = len(j.estimates)
-            j.add(ts[i], q_a, tuple(q6[best_pos].tolist()), None, None)
-            if self.log_diagnostics and len(j.estimates) != n_est:
-                self.diagnostics_log.append((ts[i], diagnostics(self)))
-            snaps[c].append((int(best_pos), j.n_good, j.delta, j.rate, j.t_ref))
-            cand[c] = (rc, par, ts, i + 1)
+            have = (par >= 0) | (self.latest[a] is not None)
+            rc, par = rc[have], par[have]
+            taken = j._takes(stamps[rc].tolist())
+            rc, par = rc[taken], par[taken]
+            q_a = q6[ra[np.maximum(par, 0)]] if len(ra) else np.zeros((len(rc), 4))
+            if np.any(par < 0):
+                q_a[par < 0] = self.latest[a][0]
+            events += [(int(rc[k]), c, w) for k, w in j._add_bulk(stamps[rc], q_a, q6[rc])]
+        events.sort(key=itemgetter(0))
+        for at, c, w in events:
+            j = self.joints[c]
+            self.last_stamp = self._now = float(stamps[at])
+            j._estimate(self._now, w)
+            if self.log_diagnostics:
+                self.diagnostics_log.append((self._now, diagnostics(self)))
+            snaps[c].append((at, j.n_good, j.delta, j.rate, j.t_ref))
         self.last_stamp = self._now = float(stamps[-1])
         vd = rows.column('mag_delta')
         for r, ix in pos.items():
@@ -1066,8 +1160,8 @@ class ChainCorrector:
                 total = total + self._offsets_at(self.joints[p], snaps[p], ix, t)
                 p = self.parent[p]
             half = (0.5 * (total + 0.0)).tolist()
-            s = np.array([math.sin(h) for h in half])
-            co = np.array([math.cos(h) for h in half])
+            s = np.fromiter(map(math.sin, half), float, len(half))
+            co = np.fromiter(map(math.cos, half), float, len(half))
             x, y, z, w = q6[ix, 0], q6[ix, 1], q6[ix, 2], q6[ix, 3]
             quat[ix] = np.stack([co * x - s * y, co * y + s * x, co * z + s * w, co * w - s * z], axis=1)
         return rows.blocks(self.prefixes, quat, np.ones(len(rows), bool))
@@ -1301,6 +1395,10 @@ def push_rows(corrector: ChainCorrector, prefix: str, res: dict, option: str = '
     return out
 
 
+_RECOMPUTED = frozenset(('quat', 'valid', 'pitch', 'yaw', 'roll'))
+"""The keys ``released_rows`` writes anew (the released orientation and its angles)."""
+
+
 def released_rows(released: Sequence) -> dict[str, dict]:
     """Released samples (``Released`` or ``ReleasedBlock`` items) grouped per prefix as
     batch-style dicts: every key of the payloads' result dicts sliced to the released rows,
@@ -1326,10 +1424,15 @@ def released_rows(released: Sequence) -> dict[str, dict]:
                 b.quat = np.array(b.quat, dtype=float)
                 b.valid = np.array(b.valid, dtype=bool)
         first = blocks[0].res
+        # each block's rows as a slice where they are a run of its batch (a view, not a copy)
+        sel = [slice(int(b.rows[0]), int(b.rows[-1]) + 1) if len(b.rows) and b.rows[-1] - b.rows[0] == len(b.rows) - 1
+               and np.all(np.diff(b.rows) == 1) else b.rows for b in blocks]
         d: dict = {}
         for key, val in first.items():
-            if isinstance(val, np.ndarray) and val.ndim >= 1:  # the rows, a batch at a time
-                d[key] = np.concatenate([b.res[key][b.rows] for b in blocks])
+            if key in _RECOMPUTED:
+                d[key] = None  # (in its place among the keys)
+            elif isinstance(val, np.ndarray) and val.ndim >= 1:  # the rows, a batch at a time
+                d[key] = np.concatenate([b.res[key][k] for b, k in zip(blocks, sel)])
             elif isinstance(val, list):
                 d[key] = [b.res[key][k] for b in blocks for k in b.rows.tolist()]
         d['quat'] = np.concatenate([b.quat for b in blocks])
