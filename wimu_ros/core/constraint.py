@@ -420,7 +420,7 @@ def elbow_offsets(fa: np.ndarray, pb: np.ndarray, bounds: Sequence[tuple[int, in
     # a second local minimum of the cost far from d (every window has one minimum at least)
     rows, cols, val = (np.concatenate(x) for x in zip(*minima))
     far = np.abs(_wrap(_GRID[cols] - np.array(ds)[rows])) > math.radians(20)
-    starts = np.flatnonzero(np.r_[True, rows[1:] != rows[:-1]])
+    starts = np.flatnonzero(np.concatenate(([True], rows[1:] != rows[:-1])))
     any_far = np.logical_or.reduceat(far, starts).tolist()
     g2nds = np.minimum.reduceat(np.where(far, val, np.inf), starts).tolist()
     for w, (cpp, cqq, cpq, cpz, cqz, czz), d, f, g2nd in zip(use, mom, ds, any_far, g2nds):
