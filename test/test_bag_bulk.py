@@ -129,3 +129,58 @@ def test_raw_chunks_are_raw_messages_in_chunks(tmp_path, storage):
             for c in chunks:
                 sel = c.select('/arm/joint_states')
                 assert [c.items()[k][0] for k in sel] == ['/arm/joint_states'] * len(sel)
+
+
+def _rosbags_view(storage):
+    """What rosbags' SQLite reader knows after opening a file (its owner left out)."""
+    return ([c._replace(owner=None) for c in storage.connections], storage.metadata, storage.msgtypes,
+            storage.schema)
+
+
+@pytest.mark.parametrize('case', ['mixed', 'empty_topic', 'orphans', 'empty_bag', 'many_topics', 'old_schema'])
+def test_counting_open_knows_what_rosbags_knows(tmp_path, case):
+    """BagReader opens SQLite bags with its one-pass count (CountingSqlite3Reader): the same
+    connections (message counts, definitions, QoS), metadata (times, count) and schema as
+    rosbags' own open, which counts with a join; rosbags' own where it does not apply."""
+    from pathlib import Path
+
+    from rosbags.rosbag2.storage_sqlite3 import Sqlite3Reader
+
+    from wimu_ros.bag import reader as rd
+    bag = tmp_path / 'bag'
+    with wr.BagWriter(bag) as w:
+        if case != 'empty_bag':
+            w.write_many(_messages())
+        if case == 'empty_topic':
+            w.add_topic('/wimu/silent', wr.MAG)
+        if case == 'many_topics':
+            for k in range(rd.COUNT_TOPICS_MAX + 1):
+                w.write_raw(f'/t{k}', wr.JOINT_STATE, STAMPS[k], _messages()[1][3])
+    db = next(bag.glob('*.db3'))
+    if case == 'orphans':  # messages of a topic id without a topics row count in the total only
+        with sqlite3.connect(db) as conn:
+            conn.execute('INSERT INTO messages (topic_id, timestamp, data) VALUES (99, ?, ?)', (STAMPS[5], b'x'))
+    if case == 'old_schema':
+        with sqlite3.connect(db) as conn:
+            conn.execute('UPDATE schema SET schema_version = 3')
+    with BagReader(bag) as ours:
+        mine = ours._reader.storage.storages[0]
+        assert type(mine) is rd.CountingSqlite3Reader
+        theirs = Sqlite3Reader(Path(db))
+        theirs.open()
+        try:
+            assert _rosbags_view(mine) == _rosbags_view(theirs)
+        finally:
+            theirs.close()
+        counts = {k: v.count for k, v in ours.topics.items()}
+        meta = mine.metadata
+    expected = {'mixed': 700, 'empty_topic': 700, 'orphans': 700, 'empty_bag': 0, 'many_topics': 700 + 65,
+                'old_schema': 700}[case]
+    assert sum(counts.values()) == expected
+    if case == 'mixed':
+        assert counts == {'/wimu/upper_arm/imu/data_raw': 300, '/arm/joint_states': 300, '/wimu/raw_text': 100}
+        assert meta.message_count == 700 and meta.start_time == STAMPS[0] and meta.end_time == STAMPS[-1] + 1
+    if case == 'empty_topic':
+        assert counts['/wimu/silent'] == 0
+    if case == 'orphans':
+        assert meta.message_count == 701

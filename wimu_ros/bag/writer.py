@@ -309,10 +309,13 @@ class BagWriter:
         self.add_topic(topic, msgtype)
         times = np.asarray(stamps_ns, dtype=np.int64)
         cid = self._conns[topic].id
-        # the stamps as a JSON array: SQLite's json_each walks it, substr cuts the block
+        # the stamps as a JSON array: SQLite's json_each walks it, substr cuts the block; the
+        # order by position sorts the (position, stamp) pairs only, before the cutting (an
+        # ORDER BY on the outer query sorted the rows with their bytes: a third of the time)
         storage.cursor.execute(
-            'INSERT INTO messages (topic_id, timestamp, data) SELECT ?, value, substr(?, key * ? + 1, ?) '
-            'FROM json_each(?) ORDER BY key', (cid, block, size, size, '[' + ','.join(map(str, times.tolist())) + ']'))
+            'INSERT INTO messages (topic_id, timestamp, data) SELECT ?, t, substr(?, k * ? + 1, ?) '
+            'FROM (SELECT key AS k, value AS t FROM json_each(?) ORDER BY key)',
+            (cid, block, size, size, str(times.tolist())))
         writer = self._writer
         writer.counts[cid] += n
         writer.min_timestamp = min(writer.min_timestamp, int(times.min()))
