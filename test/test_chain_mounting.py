@@ -251,25 +251,35 @@ def test_offline_capture_recovers_the_hand_mounting_and_the_wrist_angles(hand_se
     assert np.all(plain[5:] > 3.0), plain  # the 20 deg hand strap shows in the wrist angles without it
 
 
-def test_live_node_captures_the_hand_mounting_as_wimu_process(hand_session, tmp_path, ros_env):
+LIVE_METHODS = {'ecompass': (ECOMPASS, ['method:=ecompass'], 7.0),
+                'fused': (COMMON, ['method:=fused', 'fused_preset:=shimmer'], 1.0)}
+"""method: wimu process's flags, the nodes' parameters, the live wrist RMSE bound after the
+capture (deg; ecompass in the fast motion, up to 2 g: a few degrees; fused offline: 0.3, the
+test above; not aligned the 20 deg hand strap puts the wrist flexion 37 deg off)."""
+
+
+@pytest.mark.parametrize('method', LIVE_METHODS)
+def test_live_node_captures_the_hand_mounting_as_wimu_process(hand_session, tmp_path, ros_env, method):
     """The orientation and joint_angles nodes in their own processes over DDS, `wimu play`
-    of the recording; this test counts the joint states until every one is in. Each equals
-    `wimu process`'s to 1e-9 rad, and so do the mounting files. Method ecompass: chosen when
-    the joint merge kept 16 samples of a segment (``core.joint_merge.HISTORY``, now 1024) and
-    the fused orientation node's first ``core.rate.WINDOW`` (20), published at once, lost 3-4
-    of the first instants live."""
+    of the recording (three sensors: upper arm, forearm, hand); this test counts the joint
+    states until every one is in. Each equals `wimu process`'s to 1e-9 rad, and so do the
+    mounting files. Fused: the orientation node holds a sensor's first ``core.rate.WINDOW``
+    (20) samples to measure the rate and publishes them at once, so one segment runs ahead
+    of the others by up to 20 samples; the joint merge keeps ``core.joint_merge.HISTORY``
+    (1024) of each (with 16 it lost 3-4 of the first instants, so only ecompass was tested)."""
     import rclpy
     from sensor_msgs.msg import JointState
 
     from wimu_ros.nodes.qos import QOS
 
     bag, truth, start, ref = hand_session
-    offline_bag, offline_file, _ = aligned_offline(hand_session, tmp_path, ECOMPASS)
+    flags, params, bound = LIVE_METHODS[method]
+    offline_bag, offline_file, _ = aligned_offline(hand_session, tmp_path, flags)
     offline = joint_states(offline_bag)
     live_file = tmp_path / 'live_mounting.yaml'
-    nodes = [['wimu_ros.nodes.orientation', '--ros-args', '-p', 'method:=ecompass',
+    nodes = [['wimu_ros.nodes.orientation', '--ros-args', *sum((['-p', a] for a in params), []),
               '-p', "sensors:=['1:upper_arm', '2:forearm', '3:hand']"],
-             ['wimu_ros.nodes.joint_angles', '--ros-args', '-p', 'method:=ecompass', '-p', f'chain:={HAND_CHAIN}',
+             ['wimu_ros.nodes.joint_angles', '--ros-args', '-p', params[0], '-p', f'chain:={HAND_CHAIN}',
               '-p', 'max_skew:=0.001', '-p', f'reference_window:=[{WINDOW[0]},{WINDOW[1]}]',
               '-p', 'reference_posture_deg:=[' + ','.join(repr(float(a)) for a in start) + ']',
               '-p', f'mounting_file:={live_file}']]
@@ -332,10 +342,8 @@ def test_live_node_captures_the_hand_mounting_as_wimu_process(hand_session, tmp_
         assert angle_between(a.rotations[name], truth[name]) < 0.3, name
     after = min(offline) + int(4e9)
     rmse = wrist_rmse({t: (None, v) for t, v in live.items()}, ref, after)
-    print(f'\nlive ecompass: joint angle RMSE (deg) after the capture {rmse.round(2)}')
-    # ecompass in the fast motion (up to 2 g): a few degrees (fused offline: 0.3, the test above);
-    # not aligned the 20 deg hand strap puts the wrist flexion 37 deg off
-    assert np.all(rmse[5:] < 7.0), rmse
+    print(f'\nlive {method}: joint angle RMSE (deg) after the capture {rmse.round(2)}')
+    assert np.all(rmse[5:] < bound), rmse
 
 
 def test_capture_service_aligns_the_hand_and_writes_it_to_the_file(tmp_path, ros_env):
