@@ -116,6 +116,68 @@ def test_receive_stamps_of_a_burst_stay_apart_per_sensor():
     assert [r.stamp for r in core.feed(frames(1, [6]), 3.0)] == [3.0]  # far back: started again
 
 
+def test_a_read_of_two_sensors_with_a_gap_is_stamped_once_per_sensor():
+    """One read holding two sensors' packets interleaved and a packet-number gap: each
+    sensor's samples are stamped once, together (core.pairing.receive_stamps), a period
+    apart ending at the read, with room for the packets lost inside the read; the other
+    sensor's packets between them change nothing; each packet stamped on its own and then
+    re-stamped as part of the burst (two rules) gave the gap's time to the wrong sample."""
+    from wimu_ros.core.pairing import DtRule
+    core = DriverCore(DriverSettings.for_sensors(SENSORS, rate_hz=20.0), WIMU)
+    assert [r.stamp for r in core.feed(frames(1, [1]) + frames(2, [1]), 6.0)] == [6.0, 6.0]
+    read = (frames(1, [2]) + frames(2, [2]) + frames(1, [3]) + frames(2, [3, 4]) + frames(1, [6])
+            + frames(2, [5]))
+    out = core.feed(read, 7.0)
+    assert [(r.sensor, r.packet_number) for r in out] == [
+        ('upper_arm', 2), ('forearm', 2), ('upper_arm', 3), ('forearm', 3), ('forearm', 4),
+        ('upper_arm', 6), ('forearm', 5)]   # read order kept
+    by = {name: [r.stamp for r in out if r.sensor == name] for name in ('upper_arm', 'forearm')}
+    # upper_arm: 2, 3, (4, 5 lost), 6 -> 6 at 7.0, 3 three periods before it
+    assert by['upper_arm'] == pytest.approx([6.8, 6.85, 7.0], abs=1e-9)
+    assert by['forearm'] == pytest.approx([6.85, 6.9, 6.95, 7.0], abs=1e-9)
+    assert core.health[1].lost == 2 and core.health[2].lost == 0
+    dt = DtRule(20.0)
+    assert [dt(t) for t in [6.0] + by['upper_arm']][1:] == pytest.approx([0.8, 0.05, 0.15], abs=1e-9)
+    # each sensor alone gives the same stamps: the grouping is per sensor
+    alone = DriverCore(DriverSettings.for_sensors(SENSORS, rate_hz=20.0), WIMU)
+    alone.feed(frames(1, [1]), 6.0)
+    assert [r.stamp for r in alone.feed(frames(1, [2, 3, 6]), 7.0)] == by['upper_arm']
+    # no room for the gap after the last stamp (7.0): a period apart, as without it
+    assert [r.stamp for r in core.feed(frames(1, [7, 10]), 7.08)] == pytest.approx([7.03, 7.08], abs=1e-9)
+    # one packet of several samples is stamped by the same rule as several packets of one:
+    # read too soon after the last stamp, each kept 1 us after the one before, ending at the read
+    d = PacketDecoder.from_config('shimmer_simple_accel_gyro')
+    rows = np.full((7, 3), 2048.0)
+    multi = DriverCore(DriverSettings.for_sensors(SENSORS, rate_hz=20.0), d)
+    one = [r.stamp for r in multi.feed(frame_am(d.encode(1, 0x7F, 10, None, rows, None, rows)), 7.0)]
+    assert one == pytest.approx(7.0 - 0.05 * np.arange(6, -1, -1), abs=1e-9)
+    soon = [r.stamp for r in multi.feed(frame_am(d.encode(1, 0x7F, 11, None, rows, None, rows)), 7.06)]
+    assert soon == pytest.approx([7.000001, 7.000002, 7.000003, 7.000004, 7.000005, 7.01, 7.06], abs=1e-9)
+    # two such packets with one lost between them, read after a stall: 14 samples and room
+    # for the lost packet's 7 (20 periods from the first to the read)
+    burst = multi.feed(b''.join(frame_am(d.encode(1, 0x7F, n, None, rows, None, rows)) for n in (12, 14)), 9.0)
+    assert [r.stamp for r in burst] == pytest.approx(
+        np.r_[8.0 + 0.05 * np.arange(7), 8.7 + 0.05 * np.arange(7)], abs=1e-9)
+    assert [r.sample_index for r in burst] == list(range(7)) * 2
+
+
+def test_serial_forwarder_reads_are_stamped_as_serial_reads():
+    """Packets a SerialForwarder connection gives in one read (feed_packets) are stamped as
+    the same frames read from a serial port (feed): a burst a period apart, not 1 us."""
+    numbers = {1: [1, 2, 3, 5], 2: [1, 2]}
+    packets = [frame_am(WIMU.encode(node, 0x81, n, -60, [2048] * 3, [0] * 3, [1843] * 3))
+               for node in (1, 2) for n in numbers[node]]
+    serial = DriverCore(DriverSettings.for_sensors(SENSORS, rate_hz=20.0), WIMU)
+    sf = DriverCore(DriverSettings.for_sensors(SENSORS, rate_hz=20.0), WIMU)
+    from wimu_ros.core.framing import Deframer
+    bodies = [f.packet for f in Deframer().feed(b''.join(packets))]
+    a = [(r.sensor, r.packet_number, r.stamp) for r in serial.feed(b''.join(packets), 3.0)]
+    b = [(r.sensor, r.packet_number, r.stamp) for r in sf.feed_packets(bodies, 3.0)]
+    assert a == b
+    assert [t for name, _, t in a if name == 'upper_arm'] == pytest.approx([2.8, 2.85, 2.9, 3.0])
+    assert sf.packets_in == 6 and sf.health[1].lost == 1
+
+
 def test_clock_set_back_one_rule_for_driver_stamps_and_dt():
     """At 10 Hz a 0.7 s set-back of the host clock: the driver starts its receive stamps
     again and DtRule starts its clock again too (one rule), so the gyro is not frozen

@@ -122,9 +122,10 @@ def test_a_toy_protocol_flows_through_driver_core(toy):
     np.testing.assert_array_equal(readings[2].accel, [1.0, 0.0, 9.81])
     np.testing.assert_array_equal(readings[2].gyro, [0.07, 0.08, 0.09])
     assert readings[0].mag is None and readings[0].frame_id == 'wrist' and readings[0].node_id == 7
-    # receive stamps (core.driver_core): the samples of the packets one read gives a period
-    # apart ending at the read (101's two and 104's one at 2.0)
-    assert [r.stamp for r in readings] == pytest.approx([1.0, 1.8, 1.9, 2.0])
+    # receive stamps (core.pairing.receive_stamps): the samples of the packets one read gives
+    # a period apart ending at the read, with room for the two packets lost inside the read
+    # (102, 103: one sample each, as 104): 104 at 2.0, 101's two at 1.6 and 1.7
+    assert [r.stamp for r in readings] == pytest.approx([1.0, 1.6, 1.7, 2.0])
     health = core.health[7]
     assert (health.packets, health.samples, health.lost) == (3, 4, 2)   # 102 (bad sum) and 103 lost
     assert core.link_counts() == {'bad_sum': 1, 'not_integers': 1, 'ack_frames': 1}

@@ -10,11 +10,14 @@ given a ``PacketDecoder``).
 
 Time stamps (``stamp_source``):
 
-* ``receive`` (default): host receive time of the packet. In a packet of n
-  samples, sample k is stamped ``rx_time - (n - 1 - k) / rate_hz``, and so are the
-  n samples of a sensor's packets read together (a burst after a stall); a sensor's
-  stamps stay 1 us after its last one unless the host clock was set back
-  (``core.pairing.receive_stamp``, the rule ``DtRule`` uses too).
+* ``receive`` (default): host receive time of the read. The packets of one read
+  are grouped per sensor and each sample is stamped once, by one rule
+  (``core.pairing.receive_stamps``): a sensor's samples of the read (one packet of
+  n, or the packets of a burst after a stall) a period apart ending at ``rx_time``
+  (sample k of one packet ``rx_time - (n - 1 - k) / rate_hz``), leaving room for
+  packets lost inside the read when it fits; a sensor's stamps stay 1 us after its
+  last one unless the host clock was set back (``core.pairing.receive_stamp``, the
+  rule ``DtRule`` uses too).
 * ``packet``: from the packet number and ``rate_hz``. The first packet of a
   sensor anchors its clock at the receive time; each next packet advances it
   by exactly n / rate_hz per packet number, so stamps have no host jitter.
@@ -32,7 +35,7 @@ import numpy as np
 from .calibration import shimmer_default
 from .health import HealthStatus, SensorHealth
 from .layout import PacketDecoder
-from .pairing import receive_stamp
+from .pairing import receive_stamp, receive_stamps
 from .packet_numbers import FIRST, NEXT, packet_step
 from .protocols import PacketProtocol, as_protocol, packet_protocol
 from .settings import DriverSettings
@@ -145,48 +148,38 @@ class DriverCore:
     # ------------------------------------------------------------------ input
     def feed(self, data: bytes, rx_time: float) -> list[Reading]:
         """Serial bytes (any split) received at ``rx_time`` -> readings."""
-        out: list[Reading] = []
-        before = dict(self._last_rx)
+        read: list[Reading] = []
+        parts: list[tuple] = []
         for frame in self.deframer.feed(data):
             packet = self.protocol.frame_packet(frame)
             if packet is None:
                 self._count('ack_frames')
                 continue
-            out += self._packet(packet, rx_time, f'frame at byte {frame.offset}')
-        if self.stamp_source != 'packet' and len(out) > 1:
-            self._spread(out, rx_time, before)
-        return out
-
-    def _spread(self, out: list[Reading], rx_time: float, before: dict[int, float]) -> None:
-        """Receive stamps of a sensor's packets read together (a burst after a stall): its
-        m samples one period apart ending at ``rx_time``, as the samples of one packet (kept
-        strictly after the sensor's stamp before this read, RECEIVE_STEP apart). Stamped 1 us
-        apart instead, the first sample after a stall carried the stall's whole time as its dt
-        and the gyro integration turned by its rate over it: 1.2 deg RMSE of elevation on the
-        fast sweep with 30 ms stalls every 0.5 s, 3.9 deg with 60 ms ones (core offline)."""
-        by_node: dict[int, list[int]] = {}
-        for k, r in enumerate(out):
-            by_node.setdefault(r.node_id, []).append(k)
-        for node_id, idx in by_node.items():
-            if len({id(out[k].packet) for k in idx}) < 2:
-                continue  # one packet: stamped as such already
-            last = before.get(node_id, -np.inf)
-            m = len(idx)
-            for j, k in enumerate(idx):
-                last = receive_stamp(rx_time - (m - 1 - j) / self.rate_hz, last)
-                out[k].stamp = last
-            self._last_rx[node_id] = last
+            self._packet(packet, f'frame at byte {frame.offset}', rx_time, read, parts)
+        return self._stamped(read, parts, rx_time)
 
     def feed_packet(self, packet: bytes, rx_time: float) -> list[Reading]:
         """One deframed packet (TinyOS: dispatch + AM header + payload) -> readings."""
-        self.packets_in += 1
-        return self._packet(packet, rx_time, 'packet')
+        return self.feed_packets([packet], rx_time)
+
+    def feed_packets(self, packets: list[bytes], rx_time: float) -> list[Reading]:
+        """Deframed packets received together at ``rx_time`` (one read of a SerialForwarder
+        connection) -> readings, stamped as one read (module docstring)."""
+        read: list[Reading] = []
+        parts: list[tuple] = []
+        for packet in packets:
+            self.packets_in += 1
+            self._packet(packet, 'packet', rx_time, read, parts)
+        return self._stamped(read, parts, rx_time)
 
     def feed_record(self, record: Any, rx_time: float) -> list[Reading]:
         """One packet as the protocol parses it (TinyOS: an AmPacket, as a bag's WimuPacket
         holds it) -> readings, without encoding it to bytes first."""
         self.packets_in += 1
-        return self._record(record, rx_time, 'packet')
+        read: list[Reading] = []
+        parts: list[tuple] = []
+        self._record(record, 'packet', rx_time, read, parts)
+        return self._stamped(read, parts, rx_time)
 
     # ------------------------------------------------------------------ reports
     def diagnostics(self, now: float, link_up: bool = True) -> list[HealthStatus]:
@@ -262,52 +255,87 @@ class DriverCore:
         self.sensors[node_id] = name
         return name
 
-    def _packet(self, packet: bytes, rx_time: float, where: str) -> list[Reading]:
+    def _packet(self, packet: bytes, where: str, rx_time: float, read: list[Reading],
+                packets: list[tuple]) -> None:
         try:
             pkt = self.protocol.parse(packet)
         except PacketError as exc:
             self._count(exc.reason)
             self._warn_once(f'am:{exc.reason}', f'{where}: {exc}')
-            return []
-        return self._record(pkt, rx_time, where)
+            return
+        self._record(pkt, where, rx_time, read, packets)
 
-    def _record(self, pkt: Any, rx_time: float, where: str) -> list[Reading]:
+    def _record(self, pkt: Any, where: str, rx_time: float, read: list[Reading],
+                packets: list[tuple]) -> None:
+        """Decode one packet, count it in its sensor's health, append its readings to
+        ``read`` (not stamped yet: ``_stamped`` stamps a read's packets once, per sensor)
+        and (node id, index of its first reading, samples, packets lost before it) to
+        ``packets``."""
         node_id = self.protocol.sensor_id(pkt)
         name = self._sensor_name(pkt, node_id)
         if name is None:
-            return []
+            return
         health = self.health[node_id]
         try:
             samples = self.protocol.decode(pkt)
         except PacketError as exc:
             health.reject(exc.reason)
             self._warn_once(f'layout:{node_id}:{exc.reason}', f'{where}: {exc}')
-            return []
+            return
         n = len(samples)
-        health.packet(samples[0].packet_number, samples[0].rssi, rx_time, n)
-        if self.stamp_source == 'packet':
-            clock = self._clocks.get(node_id)
-            if clock is None:
-                clock = self._clocks[node_id] = _PacketClock(self.rate_hz, self.max_skew)
-            t0 = clock.first_stamp(samples[0].packet_number, n, rx_time)
-        else:
-            # one read can hold several frames of a sensor (a burst after a stall): stamps
-            # stay strictly increasing per sensor, 1 us apart, so imu and mag still pair by
-            # stamp and the burst's samples are not taken for one another
-            t0 = rx_time - (n - 1) / self.rate_hz
-            last = self._last_rx.get(node_id, -np.inf)
-            t0 = receive_stamp(t0, last)
-            self._last_rx[node_id] = t0 + (n - 1) / self.rate_hz
+        lost = health.packet(samples[0].packet_number, samples[0].rssi, rx_time, n)
+        packets.append((node_id, len(read), n, lost))
         cal = self._calibration(node_id)
         accel = self._convert(cal.accel_si, [s.accel for s in samples])
         mag = self._convert(cal.mag_si, [s.mag for s in samples])
         gyro = self._convert(cal.gyro_si, [s.gyro for s in samples])
-        return [Reading(node_id=node_id, sensor=name, frame_id=name,
-                        stamp=t0 + k / self.rate_hz, packet_number=s.packet_number,
-                        rssi=s.rssi, sample_index=s.sample_index,
-                        samples_per_packet=s.samples_per_packet,
-                        accel=accel[k], mag=mag[k], gyro=gyro[k], packet=pkt, raw=s)
-                for k, s in enumerate(samples)]
+        read += [Reading(node_id=node_id, sensor=name, frame_id=name, stamp=0.0,
+                         packet_number=s.packet_number, rssi=s.rssi, sample_index=s.sample_index,
+                         samples_per_packet=s.samples_per_packet,
+                         accel=accel[k], mag=mag[k], gyro=gyro[k], packet=pkt, raw=s)
+                 for k, s in enumerate(samples)]
+
+    def _stamped(self, read: list[Reading], packets: list[tuple], rx_time: float) -> list[Reading]:
+        """The readings of one read, each stamped once: by its sensor's packet clock
+        (``stamp_source: packet``), or with the sensor's other packets of this read
+        (``core.pairing.receive_stamps``)."""
+        if not packets:
+            return read
+        rate = self.rate_hz
+        if self.stamp_source == 'packet':
+            for node_id, i, n, _ in packets:
+                clock = self._clocks.get(node_id)
+                if clock is None:
+                    clock = self._clocks[node_id] = _PacketClock(rate, self.max_skew)
+                t0 = clock.first_stamp(read[i].packet_number, n, rx_time)
+                for k in range(n):
+                    read[i + k].stamp = t0 + k / rate
+        elif len(packets) == 1:
+            self._receive_stamps(read, packets, rx_time)
+        else:
+            by_node: dict[int, list[tuple]] = {}
+            for p in packets:
+                by_node.setdefault(p[0], []).append(p)
+            for group in by_node.values():
+                self._receive_stamps(read, group, rx_time)
+        return read
+
+    def _receive_stamps(self, read: list[Reading], group: list[tuple], rx_time: float) -> None:
+        """Stamp one sensor's packets of one read (``group``), after its last stamp."""
+        node_id = group[0][0]
+        last = self._last_rx.get(node_id, -np.inf)
+        if len(group) == 1 and group[0][2] == 1:   # one sample: receive_stamps' rule, inline
+            stamp = read[group[0][1]].stamp = receive_stamp(rx_time, last)
+        else:
+            stamps = receive_stamps([p[2] for p in group], [p[3] for p in group], rx_time,
+                                    self.rate_hz, last)
+            j = 0
+            for _, i, n, _ in group:
+                for k in range(n):
+                    read[i + k].stamp = stamps[j]
+                    j += 1
+            stamp = stamps[-1]
+        self._last_rx[node_id] = stamp
 
     def _confirmed(self, pkt: Any, node_id: int) -> bool:
         """A packet of an unknown node id: True once it has sent UNKNOWN_CONFIRM consistent ones."""

@@ -207,6 +207,42 @@ def receive_stamp(stamp: float, last: float) -> float:
     return stamp if set_back(stamp, last) else max(stamp, last + RECEIVE_STEP)
 
 
+def receive_stamps(counts: list[int], lost: list[int], rx_time: float, rate_hz: float,
+                   last: float) -> list[float]:
+    """Receive stamps of one sensor's packets read together (one packet, or a burst after a
+    stall): packet i holds ``counts[i]`` samples and ``lost[i]`` packets were lost just before
+    it. The samples are placed a period apart ending at ``rx_time``, as the samples of one
+    packet, and a gap inside the read leaves room for the lost packets' samples (each as many
+    as the packet after it), so the sample after the gap gets the gap's time as its dt; when
+    that room does not fit after ``last`` (the sensor's last stamp), the samples go a period
+    apart without it. Each stamp is then kept after the one before (``receive_stamp``; the
+    first after ``last``). Stamped 1 us apart instead of a period, the first sample after a
+    stall carried the stall's whole time as its dt and the gyro turned by its rate over it."""
+    m = len(counts)
+    if m == 1:
+        starts, end = [0], counts[0] - 1
+    else:
+        starts = [0] * m
+        for i in range(1, m):
+            starts[i] = starts[i - 1] + counts[i - 1] + lost[i] * counts[i]
+        end = starts[-1] + counts[-1] - 1
+        if end != sum(counts) - 1:
+            first = rx_time - end / rate_hz
+            if not set_back(first, last) and first < last + RECEIVE_STEP:  # no room for the gap
+                starts = [0] * m
+                for i in range(1, m):
+                    starts[i] = starts[i - 1] + counts[i - 1]
+                end = starts[-1] + counts[-1] - 1
+    stamps = []
+    for start, n in zip(starts, counts):
+        t0 = rx_time - (end - start) / rate_hz
+        stamps += [t0 + k / rate_hz for k in range(n)] if n > 1 else [t0]
+    if not set_back(stamps[0], last) and stamps[0] < last + RECEIVE_STEP:
+        for j, stamp in enumerate(stamps):  # read too soon after the last stamp
+            last = stamps[j] = receive_stamp(stamp, last)
+    return stamps
+
+
 class DtRule:
     """dt between a sensor's consecutive samples: the stamp difference.
 
