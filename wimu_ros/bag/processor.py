@@ -636,10 +636,10 @@ def _process(inp: str | Path, out: Path, tmp: Path, opts: ProcessOptions | None,
                     if role is not None:
                         merger.push(role, res)
                 if constraints is not None:  # the joints' confidence, as the live node's /diagnostics
-                    for stamp, statuses in constraints.take_diagnostics():
-                        ns = wr.seconds_to_ns(stamp)
-                        dst.write(DIAGNOSTICS_TOPIC, wr.DIAGNOSTIC_ARRAY, ns,
-                                  wr.diagnostic_array_msg(ns, statuses, 'wimu process'))
+                    stamps = [(wr.seconds_to_ns(t), s) for t, s in constraints.take_diagnostics()]
+                    dst.write_many([(DIAGNOSTICS_TOPIC, wr.DIAGNOSTIC_ARRAY, ns,
+                                     wr.diagnostic_array_cdr(ns, statuses, 'wimu process'))
+                                    for ns, statuses in stamps])
 
             def flush(track: SensorTrack, final: bool = False) -> None:
                 res = track.run(final)
