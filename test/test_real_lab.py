@@ -40,11 +40,13 @@ def _header(stamp_ns: int, frame: str):
 
 
 def write_lab_bag(path: Path, ch: sc.TwoSegmentData, storage: str = 'sqlite3', imu_topic: str = 'imu/data_raw',
-                  mag: bool = True, offsets=(0.0, 0.0), receive=None, orientation=False) -> None:
+                  mag: bool = True, offsets=(0.0, 0.0), receive=None, orientation=False,
+                  scale=(1.0, 1.0, 1.0)) -> None:
     """A two-sensor bag as ``ros2 bag record`` of other IMUs' drivers writes it: receive (log)
     times LATENCY s after each sample (``receive``: a function of the sample time instead),
     header stamps on each sensor's own clock (``offsets`` s added), frame ids ``imu_link``,
-    the IMU's own orientation in the message when ``orientation`` (or on ``imu/data``)."""
+    the IMU's own orientation in the message when ``orientation`` (or on ``imu/data``); ``scale``:
+    the (gyro, accel, mag) numbers times these (another unit)."""
     T = TS.types
     plugin = StoragePlugin.MCAP if storage == 'mcap' else StoragePlugin.SQLITE3
     with Writer(path, version=8, storage_plugin=plugin) as w:
@@ -63,12 +65,12 @@ def write_lab_bag(path: Path, ch: sc.TwoSegmentData, storage: str = 'sqlite3', i
                 msg = T[IMU](header=h, orientation=T['geometry_msgs/msg/Quaternion'](
                     x=q[0], y=q[1], z=q[2], w=q[3]),
                     orientation_covariance=np.array([0.01, 0, 0, 0, 0.01, 0, 0, 0, 0.01] if own else [-1.0] + [0.0] * 8),
-                    angular_velocity=_v3(g[k]), angular_velocity_covariance=np.zeros(9),
-                    linear_acceleration=_v3(a[k]), linear_acceleration_covariance=np.zeros(9))
+                    angular_velocity=_v3(scale[0] * g[k]), angular_velocity_covariance=np.zeros(9),
+                    linear_acceleration=_v3(scale[1] * a[k]), linear_acceleration_covariance=np.zeros(9))
                 w.write(conns[p, 'imu'], log, TS.serialize_cdr(msg, IMU))
                 if mag:
                     w.write(conns[p, 'mag'], log, TS.serialize_cdr(T[MAG](
-                        header=h, magnetic_field=_v3(m[k]), magnetic_field_covariance=np.zeros(9)), MAG))
+                        header=h, magnetic_field=_v3(scale[2] * m[k]), magnetic_field_covariance=np.zeros(9)), MAG))
 
 
 def wimu_process(*args) -> subprocess.CompletedProcess:
@@ -182,3 +184,26 @@ def test_receive_times_that_are_no_clock_move_nothing(chain, reference, tmp_path
     assert f'{PB}/imu/data_raw: header stamps' in r.stderr and 'no receive clock' in r.stderr
     assert 'a clock of its own' not in r.stderr
     assert rmse_after(chain, tmp_path / "out.bag") > 3.0 > rmse_after(chain, reference) + 1.0  # paired 3 s off
+
+
+def test_numbers_in_another_unit_get_one_line_each(chain, tmp_path):
+    """A magnetometer in gauss (its driver forgot the 1e-4), a gyroscope in deg/s: one warning
+    per sensor and field naming the topic and the unit it looks like. The field's unit does not
+    change the 9D orientation (VQF takes its direction; its disturbance checks are relative):
+    the same as in tesla to 1e-9."""
+    write_lab_bag(tmp_path / 't.bag', chain)
+    write_lab_bag(tmp_path / 'g.bag', chain, scale=(1.0, 1.0, 1e4))
+    base = ('--method', 'fused', '--fused-preset', 'default', '--prefix', PA, '--prefix', PB)
+    assert wimu_process(tmp_path / 't.bag', tmp_path / 't.out', *base).returncode == 0
+    r = wimu_process(tmp_path / 'g.bag', tmp_path / 'g.out', *base)
+    assert r.returncode == 0, r.stderr
+    warn = [ln for ln in r.stderr.splitlines() if 'warning' in ln]
+    assert len(warn) == 2 and all(f'{p}/imu/mag: magnetic_field norm ' in w and 'it looks like gauss' in w
+                                  for p, w in zip((PA, PB), warn)), r.stderr
+    for p in (PA, PB):
+        assert np.allclose(outputs(tmp_path / 'g.out', p)[1], outputs(tmp_path / 't.out', p)[1], rtol=0, atol=1e-9)
+    write_lab_bag(tmp_path / 'd.bag', chain, scale=(180.0 / np.pi, 1.0, 1.0))
+    r = wimu_process(tmp_path / 'd.bag', tmp_path / 'd.out', *base)
+    warn = [ln for ln in r.stderr.splitlines() if 'warning' in ln]
+    assert len(warn) == 2 and all(f'{p}/imu/data_raw: angular_velocity up to ' in w and 'deg/s' in w
+                                  for p, w in zip((PA, PB), warn)), r.stderr

@@ -56,6 +56,7 @@ from wimu_ros.core import constraint as core_constraint
 from wimu_ros.core import frames
 from wimu_ros.core import mounting as core_mounting
 from wimu_ros.core import orientation as core_orientation
+from wimu_ros.core import units
 from wimu_ros.core.driver_core import DriverCore
 from wimu_ros.core.joint_merge import JointMerge
 from wimu_ros.core.settings import (ConstraintSettings, DriverSettings, JointSettings, OrientationSettings,
@@ -224,6 +225,20 @@ class SensorTrack:
         self.use_mag = True
         """False: VQF runs without the magnetometer (6D; magnetometer-free constraint mode)."""
         self.fallbacks = 0
+        self.units_checked = False
+        self.unit_notes: list[str] = []
+        """Lines for numbers of another unit than REP 145's (core.units), from the first samples."""
+
+    def _check_units(self, imus: np.ndarray, mags: np.ndarray) -> None:
+        """core.units on this sensor's first batch (once it has enough samples of a kind)."""
+        gyro = imus['angular_velocity'][imus['angular_velocity_covariance'][:, 0] != -1.0]
+        accel = imus['linear_acceleration'][imus['linear_acceleration_covariance'][:, 0] != -1.0]
+        if max(len(gyro), len(accel)) < units.MIN_SAMPLES:
+            return
+        self.units_checked = True
+        mag_topic = rd.prefix_topic(self.prefix, rd.MAG)
+        self.unit_notes += [n for n in (units.accel_note(self.source, accel), units.gyro_note(self.source, gyro),
+                                        units.mag_note(mag_topic, mags['magnetic_field'])) if n]
 
     def frame(self, frame_id: str) -> int:
         ix = self._frame_ix.get(frame_id)
@@ -280,6 +295,8 @@ class SensorTrack:
         for g in mag_groups:
             mags['stamp'][g.index] = cdr_fast.stamps_of(g.rec)
             mags['magnetic_field'][g.index] = cdr_fast.vec3_of(g.rec, 'magnetic_field')
+        if not self.units_checked:
+            self._check_units(imus, mags)
         if self.clocks is not None:
             shift = self.clocks.shift(self.source, imus['stamp'], imus['log_time'])
             if shift:
@@ -722,6 +739,7 @@ def _process(inp: str | Path, out: Path, tmp: Path, opts: ProcessOptions | None,
         for name, n in sorted(report.fallbacks.items()):
             report.notes.append(f'method fused: {n} of {by_name[name].count} orientations of {name} '
                                 'are ecompass (no usable gyroscope sample)')
+        report.warnings += [n for t in tracks.values() for n in t.unit_notes]
         report.warnings += clocks.notes + clocks.drift_notes()
         report.rates = {t.name: t.gate.rate for t in tracks.values()}
         report.notes += [t.gate.note for t in tracks.values() if t.gate.note and not t.gate.warning]
