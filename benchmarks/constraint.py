@@ -504,25 +504,8 @@ def heldout(quick: bool = False, progress=print) -> dict:
     return rows
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument('--quick', action='store_true', help='one seed, 30 s chains, 8 s of live play')
-    ap.add_argument('--seeds', type=int, default=None)
-    ap.add_argument('--no-live', action='store_true', help='skip the live CPU part (no ROS)')
-    ap.add_argument('--only', choices=('heldout', 'synthetic'), help='run only this part (heldout: the held-out-like '
-                    'table; synthetic: the synthetic chains table)')
-    ap.add_argument('--json', metavar='FILE')
-    args = ap.parse_args(argv)
-    seeds = args.seeds or (1 if args.quick else 3)
-    duration = 30.0 if args.quick else 60.0
-    result: dict = {'load_average_at_start': os.getloadavg(), 'seeds': seeds, 'duration_s': duration}
-    if args.only != 'synthetic':
-        print(f'held-out-like hinge chains (relative orientation after {SKIP_S:.0f} s, RMSE deg; '
-              f'{"1 seed" if args.quick else "3 seeds (10 min: 1)"}); {QMT_NOTE}')
-        print(f'{"condition":40s}' + ''.join(f'{m[:9]:>10s}' for m in HELDOUT_METHODS))
-        result['heldout'] = heldout(args.quick)
-        if args.only == 'heldout':
-            return _done(result, args)
+def _synthetic(result: dict, seeds: int, duration: float) -> None:
+    """The synthetic chains table (printed, and into result['accuracy'])."""
     acc = accuracy(seeds, duration)
     result['accuracy'] = acc
     methods = ('9D fused', 'constraint', 'combined', 'smoothed')
@@ -531,6 +514,29 @@ def main(argv=None) -> int:
     print(f'{"chain/field":16s}' + ''.join(f'{m:>18s}' for m in methods))
     for key, row in acc.items():
         print(f'{key:16s}' + ''.join(f'{row[m]["rmse_deg"]:>10.2f} / {row[m]["max_deg"]:5.1f}' for m in methods))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument('--quick', action='store_true', help='one seed, 30 s chains, 8 s of live play')
+    ap.add_argument('--seeds', type=int, default=None)
+    ap.add_argument('--no-live', action='store_true', help='skip the live CPU part (no ROS)')
+    ap.add_argument('--only', choices=('heldout', 'synthetic', 'arm'), help='run only this part (heldout: the held-out-like '
+                    'table; synthetic: the synthetic chains table; arm: the simulated arm through wimu process)')
+    ap.add_argument('--json', metavar='FILE')
+    args = ap.parse_args(argv)
+    seeds = args.seeds or (1 if args.quick else 3)
+    duration = 30.0 if args.quick else 60.0
+    result: dict = {'load_average_at_start': os.getloadavg(), 'seeds': seeds, 'duration_s': duration}
+    if args.only not in ('synthetic', 'arm'):
+        print(f'held-out-like hinge chains (relative orientation after {SKIP_S:.0f} s, RMSE deg; '
+              f'{"1 seed" if args.quick else "3 seeds (10 min: 1)"}); {QMT_NOTE}')
+        print(f'{"condition":40s}' + ''.join(f'{m[:9]:>10s}' for m in HELDOUT_METHODS))
+        result['heldout'] = heldout(args.quick)
+        if args.only == 'heldout':
+            return _done(result, args)
+    if args.only != 'arm':
+        _synthetic(result, seeds, duration)
     if args.only == 'synthetic':
         return _done(result, args)
     arm_rows = simulated_arm(1 if args.quick else 2, 40.0 if args.quick else 60.0)
@@ -542,6 +548,8 @@ def main(argv=None) -> int:
     for key, row in arm_rows.items():
         print(f'{key:28s}' + ''.join(f'{r["after10"][0]:>8.2f} /{r["after10"][1]:5.2f} |{r["after30"][0]:5.2f} /'
                                      f'{r["after30"][1]:5.2f}' for r in row.values()))
+    if args.only == 'arm':
+        return _done(result, args)
     cost = core_cost(10.0 if args.quick else 20.0)
     result['core_us_per_sample_pair'] = cost
     print('core, us per 2-sensor sample: ' + ', '.join(f'{k} {v:.0f}' for k, v in cost.items()))
