@@ -201,3 +201,26 @@ def _oracle_unescape(raw: bytes) -> bytes:
     for b in it:
         out.append(next(it) ^ 0x20 if b == 0x7D else b)
     return bytes(out)
+
+
+def _escape_byte_by_byte(data: bytes) -> bytes:
+    """HDLC escaping by its definition, one byte at a time."""
+    out = bytearray()
+    for b in data:
+        out += bytes([0x7D, b ^ 0x20]) if b in (0x7E, 0x7D) else bytes([b])
+    return bytes(out)
+
+
+@given(st.binary(max_size=80) | st.lists(st.sampled_from([0x7D, 0x7E, 0x5D, 0x5E, 0x20, 0x00]),
+                                         max_size=40).map(bytes))
+@settings(max_examples=500, deadline=None)
+def test_escape_is_the_byte_by_byte_escaping(data):
+    assert fr.escape(data) == _escape_byte_by_byte(data)
+    assert fr.unescape(fr.escape(data)) == data
+    assert 0x7E not in fr.escape(data)
+
+
+def test_escape_golden():
+    assert fr.escape(b'\x7d\x7e') == b'\x7d\x5d\x7d\x5e'
+    assert fr.escape(b'\x7e\x5e\x7d') == b'\x7d\x5e\x5e\x7d\x5d'
+    assert fr.escape(bytearray(b'a\x7eb')) == b'a\x7d\x5eb'

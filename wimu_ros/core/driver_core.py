@@ -357,4 +357,4 @@ class DriverCore:
     def _convert(fn: Callable, rows: list) -> list:
         if rows[0] is None:
             return [None] * len(rows)
-        return list(np.asarray(fn(np.vstack(rows)), dtype=float))
+        return list(np.asarray(fn(np.array(rows, dtype=float)), dtype=float))  # rows (3,): np.vstack's (n, 3)

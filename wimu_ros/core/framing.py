@@ -28,16 +28,15 @@ def crc16(data: bytes) -> int:
     return binascii.crc_hqx(data, 0)
 
 
+_FLAG_B, _ESCAPE_B = bytes([FLAG]), bytes([ESCAPE])
+_FLAG_ESCAPED, _ESCAPE_ESCAPED = bytes([ESCAPE, FLAG ^ XOR]), bytes([ESCAPE, ESCAPE ^ XOR])
+
+
 def escape(data: bytes) -> bytes:
-    """Escape flag and escape bytes (7E -> 7D 5E, 7D -> 7D 5D)."""
-    out = bytearray()
-    for b in data:
-        if b == FLAG or b == ESCAPE:
-            out.append(ESCAPE)
-            out.append(b ^ XOR)
-        else:
-            out.append(b)
-    return bytes(out)
+    """Escape flag and escape bytes (7E -> 7D 5E, 7D -> 7D 5D): the escape bytes first, so
+    those the flags' escapes bring in stay as they are (two bytes.replace: a tenth of the
+    time of the loop over the bytes that was a third of ``wimu simulate``'s framing)."""
+    return bytes(data).replace(_ESCAPE_B, _ESCAPE_ESCAPED).replace(_FLAG_B, _FLAG_ESCAPED)
 
 
 def encode_am(pkt: AmPacket) -> bytes:
