@@ -13,7 +13,12 @@ rotation; 100 Hz; no orientations given, so VQF 6D runs inside):
   the segment axis, at several gyro noise / gyro bias / soft-tissue levels.
 - ``sweep``: the elbow with 3 deg RMS soft tissue after 20 s (the issue's target
   case) over ``--sweep`` seeds (default 20): each seed's error of both axes, the
-  median and the worst seed.
+  median and the worst seed; the same over as many held-out seeds from 100 on
+  (``holdout``: nothing is tuned on them). Each seed's error split into the two
+  weakly observed directions (the flexion axis tilted towards the forearm's mean
+  direction in the upper-arm sensor, the pronation axis towards the flexion axis'
+  mean direction in the forearm sensor: with ``c``, the cosine of the angle between
+  the axes, they change the residuals almost alike) and the rest.
 - ``carry``: ``core.twoseg.make_chain`` elbows (sensors on the segments, 20 s, no soft
   tissue) whose axes are 10 and 20 deg off perpendicular: what the elbow fit's prior
   on that angle (``core.joint_axes.CARRY_PRIOR``, centred on 90 deg) costs.
@@ -51,6 +56,7 @@ RATE = 100.0
 DURATIONS = (10.0, 20.0, 30.0)
 SOFT = (0.0, 3.0)
 SWEEP_SEEDS = 20
+HOLDOUT_START = 100
 SWEEP_SOFT = 3.0
 CARRY_DEG = (10.0, 20.0)
 NOISE_LEVELS = (  # gyro noise rad/s, gyro bias rad/s, soft tissue deg RMS
@@ -89,13 +95,24 @@ def line_deg(a, b) -> float:
     return min(deg(a, b), deg(-np.asarray(a), b))
 
 
-def sweep(n_seeds: int) -> dict:
-    """The elbow, SWEEP_SOFT deg RMS soft tissue, 20 s, seeds 0 .. n_seeds - 1."""
+def weak_split(p: twoseg.SimulatedPair, e) -> dict:
+    """Signed parts (deg) of each axis' error along its weakly observed direction
+    (``SimulatedPair.weak_directions``) and across it."""
+    out = {}
+    for key, axis, est, along in zip('ab', (p.axis_a, p.axis_b), (e.axis_a, e.axis_b), p.weak_directions()):
+        d = np.asarray(est) - axis
+        out[f'weak_{key}'] = math.degrees(float(d @ along))
+        out[f'across_{key}'] = math.degrees(float(d @ np.cross(axis, along)))
+    return out
+
+
+def sweep(n_seeds: int, start: int = 0) -> dict:
+    """The elbow, SWEEP_SOFT deg RMS soft tissue, 20 s, seeds start .. start + n_seeds - 1."""
     rows = []
-    for seed in range(n_seeds):
+    for seed in range(start, start + n_seeds):
         p = twoseg.simulated_pair('arm', seed, SWEEP_SOFT, 20.0, RATE)
         r = one('elbow', p.gyr_a, p.gyr_b, p.acc_a, p.acc_b, (p.axis_a, p.axis_b))
-        r.pop('estimate')
+        r.update(weak_split(p, r.pop('estimate')))
         r['seed'] = seed
         rows.append(r)
         print(f'  sweep elbow soft {SWEEP_SOFT:g} 20 s seed {seed}: {r["err_a"]:.2f} / {r["err_b"]:.2f} deg '
@@ -162,6 +179,7 @@ def run(quick: bool, n_sweep: int = SWEEP_SEEDS) -> dict:
             print(f'  noise {joint} {noise:g} {bias:g} {soft:g}: {out["noise"][f"{joint}|{noise:g}|{bias:g}|{soft:g}"]}',
                   file=sys.stderr)
     out['sweep'] = sweep(n_sweep)
+    out['holdout'] = sweep(n_sweep, HOLDOUT_START)
     out['carry'] = carry(seeds)
     clean = [out['simulator'][f'{j}|0|20'] for j in ('elbow', 'hinge')]
     out['target'] = {'what': f'axes within {TARGET_DEG:g} deg after 20 s on the simulator (no soft tissue)',
@@ -199,11 +217,17 @@ def tables(res: dict, quick: bool) -> str:
         lines.append(f'  {key:8} flexion {mm("flexion_deg")} [{mm("true_mounting_flexion_deg")}]   forearm rotation '
                      f'{mm("forearm_rotation_deg")} [{mm("true_mounting_forearm_rotation_deg")}]')
     sw = res['sweep']
-    lines += ['', f'Elbow, {SWEEP_SOFT:g} deg RMS soft tissue, 20 s, over {sw["n"]} seeds: axis A / axis B (deg) per seed:']
-    lines += ['  ' + '  '.join(f'{r["seed"]}: {r["err_a"]:.2f} / {r["err_b"]:.2f}' for r in sw['rows'][i:i + 5])
-              for i in range(0, len(sw['rows']), 5)]
-    lines.append(f'  worse axis median {sw["median_deg"]:.2f}, worst {sw["max_deg"]:.2f} deg (seed {sw["worst_seed"]}); '
-                 f'{sw["within_target"]} of {sw["n"]} seeds within {TARGET_DEG:g} deg; ok {sw["ok"]}/{sw["n"]}')
+    for name, part in (('', sw), ('held-out ', res['holdout'])):
+        lines += ['', f'Elbow, {SWEEP_SOFT:g} deg RMS soft tissue, 20 s, over {part["n"]} {name}seeds: axis A / axis B '
+                  '(deg) per seed:']
+        lines += ['  ' + '  '.join(f'{r["seed"]}: {r["err_a"]:.2f} / {r["err_b"]:.2f}' for r in part['rows'][i:i + 5])
+                  for i in range(0, len(part['rows']), 5)]
+        lines.append(f'  worse axis median {part["median_deg"]:.2f}, worst {part["max_deg"]:.2f} deg (seed '
+                     f'{part["worst_seed"]}); {part["within_target"]} of {part["n"]} seeds within {TARGET_DEG:g} deg; '
+                     f'ok {part["ok"]}/{part["n"]}')
+        lines += [f'  seed {r["seed"]}: A {r["weak_a"]:+.2f} along its weak direction, {r["across_a"]:+.2f} across; '
+                  f'B {r["weak_b"]:+.2f} along, {r["across_b"]:+.2f} across'
+                  for r in part['rows'] if max(r['err_a'], r['err_b']) > TARGET_DEG]
     lines += ['', "core.twoseg.make_chain elbows (20 s, no soft tissue), the axes' angle off 90 deg, "
               'worse axis median / max (deg):']
     lines += [f'  {c} deg off: {v["median_deg"]:.2f} / {v["max_deg"]:.2f} ({v["ok"]}/{v["n"]})'
@@ -211,7 +235,8 @@ def tables(res: dict, quick: bool) -> str:
     t = res['target']
     lines += ['', f'target: {t["what"]}: worst {t["worst_deg"]:.2f} deg -> {"met" if t["met"] else "MISSED"}',
               f'target with {SWEEP_SOFT:g} deg RMS soft tissue (reported): worst seed {sw["max_deg"]:.2f} deg -> '
-              f'{"met" if sw["max_deg"] <= TARGET_DEG else "MISSED"}']
+              f'{"met" if sw["max_deg"] <= TARGET_DEG else "MISSED"}; held-out seeds: worst '
+              f'{res["holdout"]["max_deg"]:.2f} deg']
     return '\n'.join(lines)
 
 

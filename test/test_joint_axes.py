@@ -6,6 +6,7 @@ import math
 import numpy as np
 import pytest
 import yaml
+from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from wimu_ros.core import arm, frames, twoseg
@@ -324,3 +325,29 @@ def test_the_carry_prior_does_not_pull_axes_that_are_not_perpendicular(carry):
         c_true = cosine(d.axis_a, d.axis_b)
         assert np.ptp(c_true) < 1e-6 and abs(abs(c_true[0]) - math.sin(math.radians(carry))) < 1e-6
         assert abs(abs(float(np.mean(cosine(e.axis_a, e.axis_b)))) - abs(c_true[0])) < 0.01
+
+
+def test_elbow_axes_with_3_deg_soft_tissue_err_only_where_the_motion_hardly_observes_them():
+    """3 deg RMS soft tissue, 20 s, seeds 3 and 7: the two seeds of the 20-seed sweep whose
+    pronation axis is 3.2 / 3.7 deg off. All of that error lies along the directions the
+    motion hardly observes (the flexion axis tilted towards the forearm's mean direction, the
+    pronation axis towards the flexion axis: with the cosine c of the angle between the axes,
+    they change every residual almost alike); across them both axes are within 0.7 deg, and
+    the cost at the estimate is below the cost at the true axes (the fit found its minimum:
+    what is left is the wobble's, not a local minimum's)."""
+    for seed in (3, 7):
+        p = twoseg.simulated_pair('arm', seed, 3.0, 20.0, RATE)
+        e = jx.estimate_elbow_axes(p.gyr_a, p.gyr_b, p.acc_a, p.acc_b, RATE)
+        assert e.ok and e.signs_observed, e.message
+        for axis, est, along in zip((p.axis_a, p.axis_b), (e.axis_a, e.axis_b), p.weak_directions()):
+            d = np.degrees(est - axis)
+            assert abs(float(d @ np.cross(axis, along))) < 0.7, (seed, d)
+            assert abs(float(d @ along)) < 4.5, (seed, d)  # today 1.4-3.7 deg
+        inp = jx._Inputs.check(p.gyr_a, p.gyr_b, p.acc_a, p.acc_b, RATE, None, None, 0.0)
+        Ra, Rb = inp.rotations()
+        tau = inp.tau(inp.idx)
+
+        def cost(j1, j2):  # the heading (offset, drift) and c refitted for the axes given, no prior
+            return min(least_squares(lambda q: jx._elbow_residual(Ra, Rb, tau, j1, j2, q[0], q[1], q[2]),
+                                     [e.heading_offset + k, 0.0, 0.0]).cost for k in (-0.3, 0.0, 0.3))
+        assert cost(e.axis_a, e.axis_b) < cost(p.axis_a, p.axis_b)

@@ -182,6 +182,22 @@ class SimulatedPair:
     axis_a: np.ndarray       # true axes in the sensors' data frames (``Session.joint_axes``)
     axis_b: np.ndarray
 
+    def weak_directions(self) -> tuple[np.ndarray, np.ndarray]:
+        """Elbow: the unit directions (perpendicular to each true axis) in which an axis
+        error is least observed by motion over this recording: the flexion axis tilted
+        towards the forearm's mean direction seen from sensor A (the mean of the
+        pronation axis there), the pronation axis tilted towards the flexion axis' mean
+        direction seen from sensor B. Together with the cosine of the axes' angle these
+        change the elbow fit's residuals almost alike (true sensor orientations)."""
+        tr = self.session.truth()
+        Ra, Rb = tr[self.names[0]].R[self.first:], tr[self.names[1]].R[self.first:]
+        out = []
+        for axis, seen in ((self.axis_a, np.einsum('nji,nj->ni', Ra, np.einsum('nij,j->ni', Rb, self.axis_b))),
+                           (self.axis_b, np.einsum('nji,nj->ni', Rb, np.einsum('nij,j->ni', Ra, self.axis_a)))):
+            m = seen.mean(axis=0)
+            out.append(_unit(m - (m @ axis) * axis))
+        return out[0], out[1]
+
 
 def simulated_pair(chain: str = 'arm', seed: int = 0, soft_tissue: float = 0.0, duration: float = 20.0,
                    rate_hz: float = 100.0, strap='random') -> SimulatedPair:
