@@ -51,7 +51,8 @@ PUBLISHER = textwrap.dedent('''
 ''')
 
 # Subscribes to the topics in argv[1] (JSON list) until argv[2] messages in all
-# arrived (or 30 s); prints JSON {topic: [[recv_monotonic, position0, stamp_sec], ...]}.
+# arrived (or 120 s: a loaded machine may take tens of seconds to start the player and
+# match it); prints JSON {topic: [[recv_monotonic, position0, stamp_sec], ...]}.
 SUBSCRIBER = textwrap.dedent('''
     import json, sys, time
     import rclpy
@@ -72,7 +73,7 @@ SUBSCRIBER = textwrap.dedent('''
     subs = [node.create_subscription(Clock if t == '/clock' else JointState, t, cb(t),
                                      QoSProfile(depth=1000)) for t in topics]
     print('ready', flush=True)
-    end = time.monotonic() + 30
+    end = time.monotonic() + 120
     while sum(len(v) for t, v in got.items() if t != '/clock') < want and time.monotonic() < end:
         rclpy.spin_once(node, timeout_sec=0.05)
     print(json.dumps(got), flush=True)
@@ -168,7 +169,7 @@ def run_player_with_subscriber(env, topics, want, play_args, wait=20):
                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     wait_line(sub, 'stdout', 'ready')
     play = wimu(['play', *play_args, '--wait-for-subscribers', str(wait)], env)
-    out, err = sub.communicate(timeout=60)
+    out, err = sub.communicate(timeout=180)
     return play, json.loads(out.strip().splitlines()[-1])
 
 
