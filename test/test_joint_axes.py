@@ -248,6 +248,8 @@ def test_elbow_axes_on_the_simulator_with_random_straps(soft, limit):
         e = jx.estimate_elbow_axes(p.gyr_a, p.gyr_b, p.acc_a, p.acc_b, RATE, t0=k / RATE)
         assert e.ok, e.message
         assert deg(e.axis_a, p.axis_a) < limit and deg(e.axis_b, p.axis_b) < limit
+        # the standard errors: a few hundredths of a degree rigid, most of one on soft tissue
+        assert (max(e.axis_sd_deg) < 0.15) if soft == 0 else (0.3 < min(e.axis_sd_deg) < 1.5), e.axis_sd_deg
         # the arm's own joint angles from the axes: flexion and forearm rotation up to an offset
         tr = s.truth()
         Mu, Mf = jx.elbow_mounting(e.axis_a, e.axis_b, e.long_axis_a)
@@ -263,6 +265,7 @@ def test_hinge_axes_on_the_simulator_hinge_chain_with_soft_tissue():
         e = jx.estimate_hinge_axes(p.gyr_a, p.gyr_b, p.acc_a, p.acc_b, RATE)
         assert e.ok, e.message
         assert deg(e.axis_a, p.axis_a) < limit and deg(e.axis_b, p.axis_b) < limit
+        assert e.axis_sd_deg is None  # elbow only
         tr = s.truth()
         Ma, Mb = jx.hinge_mounting(e.axis_a, e.axis_b, e.long_axis_a, e.long_axis_b)
         angle, _ = frames.elbow_from_rotations(tr[names[0]].R[k:] @ Ma, tr[names[1]].R[k:] @ Mb)
@@ -339,10 +342,13 @@ def test_elbow_axes_with_3_deg_soft_tissue_err_only_where_the_motion_hardly_obse
         p = twoseg.simulated_pair('arm', seed, 3.0, 20.0, RATE)
         e = jx.estimate_elbow_axes(p.gyr_a, p.gyr_b, p.acc_a, p.acc_b, RATE)
         assert e.ok and e.signs_observed, e.message
-        for axis, est, along in zip((p.axis_a, p.axis_b), (e.axis_a, e.axis_b), p.weak_directions()):
+        for axis, est, along, sd in zip((p.axis_a, p.axis_b), (e.axis_a, e.axis_b), p.weak_directions(),
+                                        e.axis_sd_deg):
             d = np.degrees(est - axis)
             assert abs(float(d @ np.cross(axis, along))) < 0.7, (seed, d)
             assert abs(float(d @ along)) < 4.5, (seed, d)  # today 1.4-3.7 deg
+            # the estimate's own standard error says so: about 1 deg (3.7 deg is 3.4 of them)
+            assert 0.7 < sd < 1.5 and abs(float(d @ along)) < 4.0 * sd, (seed, sd, d)
         inp = jx._Inputs.check(p.gyr_a, p.gyr_b, p.acc_a, p.acc_b, RATE, None, None, 0.0)
         Ra, Rb = inp.rotations()
         tau = inp.tau(inp.idx)

@@ -51,6 +51,12 @@ Sign conventions (documented in docs/DESIGN.md):
   upper-arm sensor's accelerations, else the sensor-to-elbow direction, else
   the sensor's x (said in ``message``).
 
+The elbow's estimate carries ``axis_sd_deg``, the standard error of each axis from the fit
+(its Jacobian and residuals, the residuals' autocorrelation over ``SE_WINDOW`` counted):
+soft-tissue wobble pushes both axes along a direction the motion hardly observes (the flexion
+axis towards the forearm's mean direction, the pronation axis towards the flexion axis; with
+c they change the residuals almost alike), and the standard error says how far.
+
 Every estimate is finite. Too little motion, too few samples or a bad fit
 give ``ok=False`` and a message naming the time span (the axes are then the
 best found, or the nominal ones of ``core.frames`` when nothing could be
@@ -104,6 +110,8 @@ axis median 2.1 -> 1.3 deg, worst 5.6 -> 3.7 deg), and costs little where it doe
 synthetic chains of ``core.twoseg.make_chain`` with the axes 10 or 20 deg off perpendicular:
 at most +0.1 deg; ``benchmarks/joint_axes.py``)."""
 ROBUST_PASSES = 2
+SE_WINDOW = 1.0
+"""s: lags of the residuals' autocorrelation counted in ``axis_sd_deg`` (Newey-West weights)."""
 """Reweighted passes of the elbow fit with the soft-L1 weights 1 / sqrt(1 + (r / 2 rms)^2)."""
 MIN_LEVER = 0.02
 """m: the elbow seen closer than this from a sensor does not decide a sign."""
@@ -142,6 +150,11 @@ class AxisEstimate:
     """The signs follow from the data (the joint located from the accelerometers); False: by the
     fallback convention (``message`` says which), so a sensor strapped upside down may get a
     flipped axis. The axes as lines are right either way (``ok``)."""
+    axis_sd_deg: Optional[tuple[float, float]] = None
+    """Elbow: standard error (deg) of axis_a and of axis_b from the fit, in each axis' worse
+    direction (``SE_WINDOW`` of residual autocorrelation counted: soft-tissue wobble is not white
+    noise); None for the hinge and where nothing was fitted. The error of one estimate is about
+    this per direction: with 3 deg RMS soft tissue and 20 s of fast motion about 1 deg."""
 
 
 # ------------------------------------------------------------------ helpers
@@ -703,6 +716,8 @@ def estimate_elbow_axes(gyr_a, gyr_b, acc_a, acc_b, rate_hz, quat_a=None, quat_b
     rms = float(np.sqrt(np.mean(res ** 2)))
     J = _elbow_jac(Ra, Rb, tau, _basis(j1), _basis(j2))(np.array([0, 0, 0, 0, d0, d1, c], float))
     excitation, _ = _excitation(J, 4, ELBOW_FULL_SENSITIVITY)
+    step = int(use[1] - use[0]) if len(use) > 1 else 1
+    sd = _axis_sd(J, res, prior if rms > 0 else 0.0, int(round(SE_WINDOW * rate / step)))
     # signs from the elbow's position seen from each sensor (all samples, full rate)
     R_ab = _relative(Ra_all, Rb_all, d0 + d1 * inp.tau(np.arange(n)))
     seg = _longest_run(good)
@@ -738,7 +753,29 @@ def estimate_elbow_axes(gyr_a, gyr_b, acc_a, acc_b, rate_hz, quat_a=None, quat_b
     long_a = _unit(long_a - (long_a @ j1) * j1)
     return _verdict('elbow', _unit(j1), _unit(j2), rms, excitation, span, '; '.join(notes),
                     long_axis_a=long_a, heading_offset=float(math.remainder(d0, 2 * math.pi)),
-                    signs_observed=not notes)
+                    signs_observed=not notes, axis_sd_deg=sd)
+
+
+def _axis_sd(J: np.ndarray, res: np.ndarray, prior: float, lags: int) -> Optional[tuple[float, float]]:
+    """Standard errors (deg) of the elbow's two axes, each in its worse direction: the sandwich
+    H^-1 G H^-1 of the least squares (H = J^T J with the prior row on c, G the residuals'
+    scores with their autocorrelation over ``lags`` samples, Newey-West weights). The axes'
+    columns of J are unit tangent directions (``_sph`` at its start), so the blocks are rad^2."""
+    H = J.T @ J
+    H[6, 6] += prior ** 2
+    S = J * res[:, None]
+    G = S.T @ S
+    for k in range(1, min(lags, len(S) - 1) + 1):
+        Gk = S[k:].T @ S[:-k]
+        G += (1.0 - k / (lags + 1)) * (Gk + Gk.T)
+    try:
+        Hi = np.linalg.inv(H)
+    except np.linalg.LinAlgError:
+        return None
+    C = Hi @ G @ Hi
+    out = tuple(math.degrees(math.sqrt(max(float(np.linalg.eigvalsh(C[i:i + 2, i:i + 2])[-1]), 0.0)))
+                for i in (0, 2))
+    return out if all(math.isfinite(x) for x in out) else None
 
 
 def _longest_run(mask: np.ndarray) -> slice:
