@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -45,10 +46,14 @@ def test_elbow_axes_from_a_bag_into_the_mounting_file(tmp_path, capsys):
     out = capsys.readouterr()
     assert rc == 0, out.err
     assert 'elbow axes of upper_arm -> forearm from 1.0-21.0 s at 100.0 Hz' in out.out
+    # each axis' standard error (rigid straps: tenths of a degree at most), and the errors within 3 of them
+    sd = re.search(r'standard error (\d+\.\d+) / (\d+\.\d+) deg\)', out.out)
+    assert sd and 0.0 < float(sd[1]) < 0.5 and 0.0 < float(sd[2]) < 0.5, out.out
     m = mt.load(mfile)
     (ja,) = m.joint_axes
     assert m.source == 'joint_axes' and ja.sensors == ('upper_arm', 'forearm')
     assert deg(ja.axis_a, p.axis_a) < 1.0 and deg(ja.axis_b, p.axis_b) < 1.0
+    assert deg(ja.axis_a, p.axis_a) < 3 * float(sd[1]) and deg(ja.axis_b, p.axis_b) < 3 * float(sd[2])
     assert ja.time_span == pytest.approx((1.0, 20.99), abs=0.011)  # first and last sample used
 
 

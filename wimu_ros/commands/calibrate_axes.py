@@ -102,7 +102,9 @@ def run(args: argparse.Namespace) -> int:
     names = tuple(rd.sensor_name(p) for p in prefixes)
     line = (f'{args.joint} axes of {names[0]} -> {names[1]} from {est.t_start:.1f}-{est.t_end:.1f} s at '
             f'{rate:.1f} Hz: axis_a {np.round(est.axis_a, 4).tolist()}, axis_b {np.round(est.axis_b, 4).tolist()} '
-            f'(RMS residual {est.rms_residual:.3g}, excitation {est.excitation:.2f})')
+            f'(RMS residual {est.rms_residual:.3g}, excitation {est.excitation:.2f}'
+            + ('' if est.axis_sd_deg is None else
+               f', standard error {est.axis_sd_deg[0]:.2f} / {est.axis_sd_deg[1]:.2f} deg') + ')')
     if not est.ok:
         print(f'wimu calibrate-axes: not estimated: {est.message}', file=sys.stderr)
         return 1
