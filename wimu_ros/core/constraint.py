@@ -785,18 +785,21 @@ class JointEstimator:
                 self.good = good = deque(g for g in good if g[3] == 'constraint')
                 self.n_run = 0  # a new start: the first constraint estimates are not rate limited
             good.append((tm, est.delta, est.confidence, source))
-            tg = np.array([g[0] for g in good]) - tm
-            cg = np.array([g[2] for g in good])
-            dg = est.delta + _wrap(np.array([g[1] for g in good]) - est.delta)  # unwrapped around the newest
+            t_good, d_good, c_good, _ = zip(*good)
+            tg = np.array(t_good) - tm
+            cg = np.array(c_good)
+            dg = est.delta + _wrap(np.array(d_good) - est.delta)  # unwrapped around the newest
+            c_sum = float(np.add.reduce(cg))  # cg.sum()
             if len(good) >= 3 and tg[-1] - tg[0] >= 0.25 * s.fit_span:
                 # weighted straight line through the recent estimates: offset at tm and drift rate
-                tw = float(cg @ tg) / float(cg.sum())
-                var = float(cg @ ((tg - tw) ** 2))
-                slope = float(cg @ ((tg - tw) * dg)) / var if var > 0 else 0.0
+                tw = float(cg @ tg) / c_sum
+                t_off = tg - tw
+                var = float(cg @ (t_off * t_off))
+                slope = float(cg @ (t_off * dg)) / var if var > 0 else 0.0
                 slope = max(-s.max_drift, min(s.max_drift, slope))
-                level = float(cg @ dg) / float(cg.sum()) - slope * tw
+                level = float(cg @ dg) / c_sum - slope * tw
             else:
-                slope, level = 0.0, float(cg @ dg) / float(cg.sum())
+                slope, level = 0.0, float(cg @ dg) / c_sum
             self.delta, self.rate, self.t_ref = wrap(level), slope, tm
             if self.n_run >= s.startup:  # limit how fast the published offset moves
                 lim = s.max_rate * s.period
