@@ -184,3 +184,21 @@ def test_counting_open_knows_what_rosbags_knows(tmp_path, case):
         assert counts['/wimu/silent'] == 0
     if case == 'orphans':
         assert meta.message_count == 701
+
+
+def test_unsynced_schema_writes_the_same_database(tmp_path):
+    """A not durable BagWriter's SQLite file (schema created with synchronous=OFF) is byte
+    for byte the durable writer's for the same writes; its connection stays unsynced."""
+    msgs = _messages()
+    files = {}
+    for durable in (True, False):
+        (tmp_path / str(durable)).mkdir()
+        path = tmp_path / str(durable) / 'bag'  # one name: the metadata row holds it
+        with wr.BagWriter(path, durable=durable) as w:
+            assert (type(w._writer.storage) is wr._UnsyncedSqlite3Writer) is not durable
+            assert w._writer.storage.conn.execute('PRAGMA synchronous').fetchone() == ((2,) if durable else (0,))
+            w.write_many(msgs)
+        files[durable] = (path / f'{path.name}.db3').read_bytes()
+    assert files[True] == files[False]
+    got, counts, _ = _content(tmp_path / 'False' / 'bag')
+    assert [(t, m, s, d) for t, m, s, d in got] == [(t, m, s, bytes(d)) for t, m, s, d in msgs]

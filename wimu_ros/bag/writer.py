@@ -47,6 +47,15 @@ RAW_TOPIC = '/wimu/raw'
 """Topic of the raw radio packets (WimuPacket) in bags."""
 
 
+class _UnsyncedSqlite3Writer(Sqlite3Writer):
+    """rosbags' SQLite writer with ``synchronous=OFF`` before its schema: rosbags creates the
+    tables one statement (one transaction, two or three fsync calls) at a time, 0.15 s of
+    waiting on this machine's disk before ``wimu process`` writes anything. For the bags not
+    ``durable`` (their files are synced once at ``close``); the same database file."""
+
+    SQLITE_SCHEMA = 'PRAGMA synchronous=OFF;\n' + Sqlite3Writer.SQLITE_SCHEMA
+
+
 class BagWriter:
     """A rosbag2 bag being written; use as a context manager (closes on exit).
 
@@ -76,6 +85,8 @@ class BagWriter:
         self._types: dict[str, str] = {}
         self._conns: dict[str, Any] = {}
         self._writer = Writer(self.path, version=BAG_VERSION, storage_plugin=StoragePlugin[STORAGES[storage].plugin])
+        if not durable:  # the schema too goes in without fsync calls
+            self._writer.STORAGE_PLUGINS = {**Writer.STORAGE_PLUGINS, StoragePlugin.SQLITE3: _UnsyncedSqlite3Writer}
         self._writer.open()
         self._open = True
         self.durable = durable
