@@ -41,12 +41,13 @@ def _header(stamp_ns: int, frame: str):
 
 def write_lab_bag(path: Path, ch: sc.TwoSegmentData, storage: str = 'sqlite3', imu_topic: str = 'imu/data_raw',
                   mag: bool = True, offsets=(0.0, 0.0), receive=None, orientation=False,
-                  scale=(1.0, 1.0, 1.0)) -> None:
+                  scale=(1.0, 1.0, 1.0), drop=None) -> None:
     """A two-sensor bag as ``ros2 bag record`` of other IMUs' drivers writes it: receive (log)
     times LATENCY s after each sample (``receive``: a function of the sample time instead),
     header stamps on each sensor's own clock (``offsets`` s added), frame ids ``imu_link``,
     the IMU's own orientation in the message when ``orientation`` (or on ``imu/data``); ``scale``:
-    the (gyro, accel, mag) numbers times these (another unit)."""
+    the (gyro, accel, mag) numbers times these (another unit); ``drop`` (prefix, t0, t1): that
+    sensor sends nothing from t0 to t1 s."""
     T = TS.types
     plugin = StoragePlugin.MCAP if storage == 'mcap' else StoragePlugin.SQLITE3
     with Writer(path, version=8, storage_plugin=plugin) as w:
@@ -60,6 +61,8 @@ def write_lab_bag(path: Path, ch: sc.TwoSegmentData, storage: str = 'sqlite3', i
             log = int(round(1e9 * (T0 + (receive(t) if receive else t + LATENCY))))
             for p, off, g, a, m, R in zip((PA, PB), offsets, (ch.gyr_a, ch.gyr_b), (ch.acc_a, ch.acc_b),
                                           (ch.mag_a, ch.mag_b), (ch.R_a, ch.R_b)):
+                if drop is not None and p == drop[0] and drop[1] <= t < drop[2]:
+                    continue
                 h = _header(int(round(1e9 * (T0 + t + off))), 'imu_link')
                 q = sc.Rotation.from_matrix(R[k]).as_quat() if own else (0.0, 0.0, 0.0, 1.0)
                 msg = T[IMU](header=h, orientation=T['geometry_msgs/msg/Quaternion'](
@@ -207,3 +210,59 @@ def test_numbers_in_another_unit_get_one_line_each(chain, tmp_path):
     warn = [ln for ln in r.stderr.splitlines() if 'warning' in ln]
     assert len(warn) == 2 and all(f'{p}/imu/data_raw: angular_velocity up to ' in w and 'deg/s' in w
                                   for p, w in zip((PA, PB), warn)), r.stderr
+
+
+@pytest.mark.parametrize('who', [PA, PB])
+def test_a_sensor_that_drops_out_for_seconds(chain, tmp_path, who):
+    """One sensor sends nothing for 3 s (out of radio range), the other goes on. Before: its
+    gyro's last rate was integrated over the 3 s (a random turn), the constraint's offset then
+    jumped and followed at its 5 deg/s rate limit: 100-173 deg of the relative orientation for
+    16 s after A's dropout. Now VQF starts again after it (keeping its bias and heading), the
+    joint's filter starts again (one warning with the span), the first estimate at the first
+    pair, and no pair takes a parent gone for the gap."""
+    write_lab_bag(tmp_path / 'in.bag', chain, drop=(who, 12.0, 15.0))
+    r = process(tmp_path / 'in.bag', tmp_path / 'out.bag')
+    assert (f'wimu process: warning: constraint {PA}:{PB}:hinge: a sensor sent nothing between 12.0 and 15.0 s; '
+            'the heading offset estimated again after it') in r.stderr.splitlines(), r.stderr
+    (sa, qa), (sb, qb) = outputs(tmp_path / 'out.bag', PA), outputs(tmp_path / 'out.bag', PB)
+    stamps = np.round(1e9 * (T0 + chain.t)).astype(np.int64)
+    kept = ~((chain.t >= 12.0) & (chain.t < 15.0))
+    assert np.array_equal(sa, stamps[kept] if who == PA else stamps) and np.array_equal(
+        sb, stamps[kept] if who == PB else stamps)  # nothing else lost
+    both = np.isin(stamps, sa) & np.isin(stamps, sb)
+    e = sc.relative_error_deg(chain.R_a[both], chain.R_b[both], qa[np.searchsorted(sa, stamps[both])],
+                              qb[np.searchsorted(sb, stamps[both])])
+    t = chain.t[both]
+    after = float(np.sqrt(np.mean(e[(t >= 15.0) & (t < 17.0)] ** 2)))
+    late = float(np.sqrt(np.mean(e[t >= 17.0] ** 2)))
+    assert after < 3.0 and late < 2.0 and np.all(np.isfinite(qa)) and np.all(np.isfinite(qb)), (after, late)
+
+
+def test_fused_after_a_dropout_batch_equals_update_and_keeps_heading_and_bias():
+    """FusedMethod on a sensor at rest, tilted and turned, with a gyro bias, and a 2 s dropout
+    (a dt of 2 s at 100 Hz): the filter starts again after it with the bias it had learned and
+    the heading it had (the 6D output goes on within 0.01 deg: nothing moved), and the batch
+    form, split anywhere, gives what update gives sample by sample (to 1e-12)."""
+    from wimu_ros.core.orientation import FusedMethod
+    R = sc.Rotation.from_euler('zyx', [70.0, 20.0, -35.0], degrees=True)
+    n = 3000
+    acc = np.tile(R.inv().apply([0.0, 0.0, 9.81]), (n, 1))
+    gyr = np.tile(np.radians([0.8, -0.5, 0.3]), (n, 1))
+    dt = np.full(n, 0.01)
+    dt[2000] = 2.0
+    one = FusedMethod(preset='default')
+    rows = [one.update(acc[k], None, gyr[k], dt[k]) for k in range(n)]
+    q6 = np.array([r.quat6d for r in rows])
+    for cut in (1, 1999, 2000, 2001, 2500):
+        two = FusedMethod(preset='default')
+        b = np.concatenate([two.batch(acc[:cut], None, gyr[:cut], dt[:cut])['quat6d'],
+                            two.batch(acc[cut:], None, gyr[cut:], dt[cut:])['quat6d']])
+        assert np.allclose(b, q6, rtol=0, atol=1e-12), cut
+    turn = sc.Rotation.from_quat(q6[2001]) * sc.Rotation.from_quat(q6[1999]).inv()
+    assert turn.magnitude() < np.radians(0.01)
+    three = FusedMethod(preset='default')
+    three.batch(acc[:2000], None, gyr[:2000], dt[:2000])
+    before = three._vqf.getBiasEstimate()[0]
+    three.batch(acc[2000:2001], None, gyr[2000:2001], dt[2000:2001])
+    assert np.allclose(before, gyr[0], atol=np.radians(0.2))  # learned at rest
+    assert np.allclose(three._vqf.getBiasEstimate()[0], before, rtol=0, atol=np.radians(0.01))  # kept

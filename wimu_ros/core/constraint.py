@@ -94,6 +94,7 @@ from typing import Any, Optional, Sequence
 
 import numpy as np
 
+from .pairing import MAX_GAP
 from .rate import estimate_rate
 
 KINDS = ('hinge', 'elbow', 'ball')
@@ -270,6 +271,14 @@ class Settings:
     released with the offsets established by then; 0: released at once (before the first
     estimate a child keeps its own 6D heading). A posture held at the start of a recording is
     then captured downstream in the right relative heading."""
+
+
+RESTART_WINDOW = 0.0
+"""s of pairs before the first estimate after a dropout (``JointEstimator.restart``): the
+offset held meanwhile is the one before it, wrong by the turn during the gap; a hinge shows
+its heading without motion, so its first pair already gives it (too little motion for an
+elbow's: that estimate is not used, the next ones come every quarter period). Hinge, 60 s at
+100 Hz, B out 25-30 s: 1.21 deg RMSE after 10 s at 0.0, 1.45 at 0.2, 4.29 before restarts."""
 
 
 def wrap(a: float) -> float:
@@ -562,6 +571,9 @@ class JointEstimator:
         """(t, delta, confidence) of every window estimate (for offline smoothing)."""
         self.sources: list[str] = []
         """what each estimate did: 'constraint' or 'magnetometer' (used), 'held' (not used)."""
+        self._quick = False
+        self.restarts: list[tuple[float, float]] = []
+        """(last stamp before, first after) of each dropout of its sensors it started again after."""
 
     @property
     def has_axes(self) -> bool:
@@ -636,6 +648,22 @@ class JointEstimator:
                                           f'B {np.round(axis_b, 3).tolist()} (rms {res.rms_residual:.3g})')
         return False, None, None, f'axes not estimated yet: {res.message}'
 
+    def restart(self, t_gone: float, t: float) -> None:
+        """A sensor of this joint came back after a dropout (``ChainCorrector``: a gap of more
+        than ``pairing.MAX_GAP`` s in its stamps): its 6D heading after the gap is not the one
+        before (the turn during the gap was never measured), so the window and the fit start
+        again; the offset is held (drift rate 0) until the first estimate after the gap, which
+        then sets it without the rate limit. Collected axis data starts again too."""
+        self.pairs.clear()
+        self.next_take = self.next_est = None
+        self.good.clear()
+        self.n_run = 0
+        if self.n_good:
+            self.delta, self.rate, self.t_ref = self.offset_at(t), 0.0, t
+        self._calib = []
+        self.restarts.append((t_gone, t))
+        self._quick = True
+
     def add(self, t: float, q_a: Sequence[float], q_b: Sequence[float],
             mag_delta: Optional[float] = None, raw: Optional[tuple] = None) -> None:
         """One pair at child stamp t (s). ``mag_delta``: the magnetometers' heading
@@ -663,7 +691,8 @@ class JointEstimator:
         while self.pairs and self.pairs[0][0] <= t - window:
             self.pairs.popleft()
         if self.next_est is None:
-            self.next_est = t + s.min_window
+            self.next_est = t + (RESTART_WINDOW if self._quick else s.min_window)
+            self._quick = False
             self.t_first = t
         if t >= self.next_est:
             # start-up: while the window is still filling, estimate four times as often
@@ -886,6 +915,8 @@ class ChainCorrector:
         self.queues: dict[str, deque] = {p: deque() for p in order}
         self.last_pushed: dict[str, Optional[float]] = {p: None for p in order}
         self.latest: dict[str, Optional[tuple]] = {p: None for p in order}
+        self.seen: dict[str, Optional[float]] = {p: None for p in order}
+        """each sensor's last stamp through ``_one`` with a gyroscope (dropouts: ``MAX_GAP``)."""
         self.mag_checks = {p: _MagCheck(settings.mag_learn_time, settings.mag_norm_tol, settings.mag_dip_tol)
                            for p in order}
         self.last_stamp: Optional[float] = None
@@ -1001,6 +1032,11 @@ class ChainCorrector:
                 j.no_gyro = '' if ok else (p or '/')
         if not ok:
             return Released(p, stamp, q9, False, payload, False)
+        last, self.seen[p] = self.seen[p], stamp
+        if last is not None and stamp - last > MAX_GAP:  # a dropout of p: its joints start again
+            for j in self.joints.values():
+                if p in (j.spec.parent, j.spec.child):
+                    j.restart(last, stamp)
         check = self.mag_checks[p]
         clean = (self.mode == 'combined' or p in self.mag_prefixes) and check.clean(stamp, q6, mag)
         s = self.s
@@ -1009,7 +1045,7 @@ class ChainCorrector:
         if p not in self.parent:
             return Released(p, stamp, q9 if self.mode == 'combined' else q6, False, payload)
         par = self.latest[self.parent[p]]
-        if par is not None:
+        if par is not None and stamp - self.seen[self.parent[p]] <= MAX_GAP:  # no pair with a parent gone
             ok = (loose and par[5]) if self.joints[p].spec.kind == 'ball' else (clean and par[1])
             md = wrap(vd - par[2]) if (ok and self._fields_agree(check.last, par[4])) else None
             rw = None if raw is None or par[3] is None else (par[3][0], raw[0], par[3][1], raw[1], par[0], q6)
@@ -1063,6 +1099,18 @@ class ChainCorrector:
         both = before.then(rows).sorted()
         ok = ~np.asarray(both.column('fallback'), dtype=bool)
         if not ok.all():
+            return None
+        # a dropout (a step of more than MAX_GAP in a sensor's stamps, a child past its parent's
+        # last stamp by more) restarts joints (``_one``): row by row
+        end = {}
+        for r, p in enumerate(self.prefixes):
+            if self.seen[p] is None:
+                return None
+            seq = np.concatenate([[self.seen[p]], both.stamp[both.rank == r]])
+            if np.any(np.diff(seq) > MAX_GAP):
+                return None
+            end[p] = seq[-1]
+        if any(end[c] - end[j.spec.parent] > MAX_GAP for c, j in self.joints.items()):
             return None
         lp0 = np.array([self.last_pushed[p] for p in self.prefixes], dtype=float)
         limit = float(lp0.min())
@@ -1151,6 +1199,7 @@ class ChainCorrector:
                 loose = check.dev is not None and check.dev[0] <= self.s.ball_norm_tol \
                     and check.dev[1] <= self.s.ball_dip_tol
                 self.latest[p] = (tuple(e[1]), False, float(vd[k]), e[7], check.last, loose)
+                self.seen[p] = float(stamps[k])
         quat = q6.copy()
         for c in self.joints:
             ix = pos[self.rank[c]]
@@ -1595,6 +1644,10 @@ class OfflineConstraints:
                 out.append(f'warning: constraint {j.spec.describe()}: {why} '
                            f'between {max(0.0, a - t0):.1f} and {max(0.0, b - t0):.1f} s '
                            '(kept the last good offset)')
+            for a, b in j.restarts:
+                out.append(f'warning: constraint {j.spec.describe()}: a sensor sent nothing between '
+                           f'{max(0.0, a - t0):.1f} and {max(0.0, b - t0):.1f} s; the heading offset '
+                           'estimated again after it')
             for a, b, msg in j.axes_failed:
                 out.append(f'warning: constraint {j.spec.describe()}: the joint axes not estimated from '
                            f'{max(0.0, a - t0):.1f}-{max(0.0, b - t0):.1f} s: '

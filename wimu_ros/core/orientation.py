@@ -35,6 +35,7 @@ import vqf
 
 from . import frames
 from .limits import MAGNETIC_INCLINATION_DEG
+from .pairing import GAP_PERIODS, MAX_GAP
 from .registry import Registry
 
 ArrayLike = Union[np.ndarray, list, tuple]
@@ -597,6 +598,10 @@ class FusedMethod:
         self._vqf: Optional[vqf.VQF] = None
         self._ts: Optional[float] = None
         self._last_gyro: Optional[Vec3] = None
+        self._yaw6 = 0.0
+        """rad: the 6D output is VQF's turned by this about the vertical (set after a dropout)."""
+        self._heading_from: Optional[np.ndarray] = None
+        """(w, x, y, z): the 6D output before a dropout, whose heading the next one continues."""
 
     def reset(self) -> None:
         """Restart the filter and the fallback history."""
@@ -604,12 +609,59 @@ class FusedMethod:
         self._vqf = None
         self._ts = None
         self._last_gyro = None
+        self._yaw6 = 0.0
+        self._heading_from = None
 
     def _filter(self, dt: float) -> vqf.VQF:
         if self._vqf is None:
             self._ts = float(self.sample_time if self.sample_time is not None else dt)
             self._vqf = vqf.VQF(self._ts, **self.vqf_params)
         return self._vqf
+
+    def _max_gap(self) -> float:
+        """s: a dt longer than this is a dropout (``pairing.MAX_GAP``, GAP_PERIODS sample times)."""
+        return max(MAX_GAP, GAP_PERIODS * self._ts)
+
+    def _restart(self) -> None:
+        """After a dropout: VQF starts again (its inclination from the next accelerometer
+        samples at once), keeping its gyro bias estimate; the gyro is not integrated over the
+        gap (the sample's rate is that of its own interval, not the gap's mean)."""
+        self._heading_from = _turn_wxyz(self._vqf.getQuat6D()[None, :], self._yaw6)[0]
+        bias, sigma = self._vqf.getBiasEstimate()
+        self._vqf.resetState()
+        self._vqf.setBiasEstimate(bias, sigma)
+        self._last_gyro = None
+
+    def _continue_heading(self, q6: np.ndarray, delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """VQF's 6D rows (w, x, y, z) and heading offsets (9D - 6D) as given out: turned by
+        ``_yaw6``, which the first row after a restart sets so that its heading continues the
+        one before the dropout (the 6D heading is the sensor's own: only a constraint, or the
+        9D, fixes it; a turn about the vertical during the gap is not seen)."""
+        if self._heading_from is not None:
+            p, n = self._heading_from, q6[0]
+            r_w = p[0] * n[0] + p[1] * n[1] + p[2] * n[2] + p[3] * n[3]
+            r_z = -p[0] * n[3] - p[1] * n[2] + p[2] * n[1] + p[3] * n[0]
+            self._yaw6 = 2.0 * math.atan2(r_z, r_w)
+            self._heading_from = None
+        if self._yaw6 == 0.0:
+            return q6, delta
+        return _turn_wxyz(q6, self._yaw6), np.mod(delta - self._yaw6 + math.pi, 2.0 * math.pi) - math.pi
+
+    def _update_batch(self, f: vqf.VQF, gyro: np.ndarray, dts: np.ndarray, a_in: np.ndarray,
+                      m_in: np.ndarray, gaps: np.ndarray) -> dict:
+        """``f.updateBatch`` on the rows (gyro scaled by dt / sample time), the filter started
+        again at each row of ``gaps`` (``_restart``)."""
+        parts = []
+        for a, b in zip(np.r_[0, gaps], np.r_[gaps, len(gyro)]):
+            if b == a:
+                continue
+            if a in gaps:
+                self._restart()
+            g_in = np.ascontiguousarray(self._interval_rates(gyro[a:b]) * (dts[a:b] / self._ts)[:, None])
+            part = f.updateBatch(g_in, a_in[a:b], m_in[a:b])
+            part['quat6D'], part['delta'] = self._continue_heading(part['quat6D'], part['delta'])
+            parts.append(part)
+        return parts[0] if len(parts) == 1 else {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
     def _interval_rates(self, gyro: np.ndarray) -> np.ndarray:
         """The rate VQF applies over each interval (see ``gyro_sampling``); keeps the last sample."""
@@ -635,7 +687,11 @@ class FusedMethod:
             res = ec._solve1(a_mean, a_cnt > 0, m_mean, m_cnt > 0)
             res.fallback = True
             return res
+        started = self._vqf is not None
         f = self._filter(dt)
+        if started and dt > self._max_gap():
+            self._restart()
+            dt = self._ts
         if self.gyro_sampling == 'instant':
             prev = g if self._last_gyro is None else self._last_gyro
             self._last_gyro = g
@@ -644,10 +700,14 @@ class FusedMethod:
         f.update(np.array([g[0] * scale, g[1] * scale, g[2] * scale]),
                  np.array(a if a_ok else (0.0, 0.0, 0.0)), np.array(m if m_ok else (0.0, 0.0, 0.0)))
         w, x, y, z = f.getQuat9D().tolist()
-        w6, x6, y6, z6 = f.getQuat6D().tolist()
+        q6, delta = f.getQuat6D(), f.getDelta()
+        if self._yaw6 or self._heading_from is not None:
+            q6, d = self._continue_heading(q6[None, :], np.array([delta]))
+            q6, delta = q6[0], d[0]
+        w6, x6, y6, z6 = q6.tolist()
         pitch, yaw, roll = _angles1(quat_to_matrix9(x, y, z, w))
         return OrientationResult(np.array([x, y, z, w]), pitch, yaw, roll, a_ok and m_ok,
-                                 quat6d=np.array([x6, y6, z6, w6]), mag_delta=float(f.getDelta()))
+                                 quat6d=np.array([x6, y6, z6, w6]), mag_delta=float(delta))
 
     def batch(self, accel: ArrayLike, mag: Optional[ArrayLike], gyro: Optional[ArrayLike],
               dt: Union[float, ArrayLike]) -> dict:
@@ -671,13 +731,17 @@ class FusedMethod:
         out['quat6d'] = out['quat'].copy()
         out['mag_delta'] = np.zeros(n)
         if np.any(use):
+            started = self._vqf is not None
             f = self._filter(float(dts[use][0]))
-            rates = self._interval_rates(gy[use])
-            g_in = np.ascontiguousarray(rates * (dts[use] / self._ts)[:, None])
+            d_use = dts[use].copy()
+            gaps = np.flatnonzero(d_use > self._max_gap())
+            if not started:
+                gaps = gaps[gaps > 0]
+            d_use[gaps] = self._ts
             a_in = np.ascontiguousarray(np.where(acc_ok[:, None], acc, 0.0)[use])
             m_in = (np.ascontiguousarray(np.where(mag_ok[:, None], mg, 0.0)[use]) if mg is not None
                     else np.zeros((int(use.sum()), 3)))
-            res = f.updateBatch(g_in, a_in, m_in)
+            res = self._update_batch(f, gy[use], d_use, a_in, m_in, gaps)
             q = res['quat9D'][:, [1, 2, 3, 0]]
             out['quat'][use] = q
             out['quat6d'][use] = res['quat6D'][:, [1, 2, 3, 0]]
@@ -689,6 +753,13 @@ class FusedMethod:
             out['valid'][use] = (acc_ok & mag_ok)[use]
         out['fallback'] = fallback
         return out
+
+
+def _turn_wxyz(q: np.ndarray, yaw: float) -> np.ndarray:
+    """Rows (w, x, y, z) turned by ``yaw`` about the world's vertical: Rz(yaw) (x) q."""
+    c, s = math.cos(0.5 * yaw), math.sin(0.5 * yaw)
+    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    return np.stack([c * w - s * z, c * x - s * y, c * y + s * x, c * z + s * w], axis=1)
 
 
 def _no_params(name: str, kw: dict) -> None:

@@ -192,6 +192,20 @@ CLOCK_SET_BACK = 0.5
 (or a bag replayed again): the driver's receive stamps and ``DtRule`` start again. One constant,
 independent of the rate, so both decide alike (at 10 Hz a 0.7 s set-back restarts both)."""
 
+MAX_GAP = 1.5
+"""s: a step between a sensor's stamps longer than this (and, for the fused filter, than
+GAP_PERIODS sample periods) is a dropout, not one sample's interval: the fused filter starts
+its orientation again after it (``orientation.FusedMethod``: the last gyro rate turned over
+the whole gap is a random turn) and a joint constraint its heading offset
+(``constraint.ChainCorrector``; no pair takes a parent gone that long). Shorter gaps are
+bridged by the last rate as before: on the synthetic hinge chains (benchmarks/constraint.py's
+held-out conditions) a 1 s gap of one sensor bridged gave 0.6-1.3 deg, started again 41 deg
+for the second after it (the hinge axis near vertical then: the heading not yet observed);
+gaps of 2-5 s started again 0.3-1.3 deg against 0.4-6.6 bridged (a 3 s gap of the parent up
+to 173 deg for 16 s in tests/test_real_lab.py's chain)."""
+
+GAP_PERIODS = 2.5
+
 RECEIVE_STEP = 1e-6
 """s between the receive stamps of one sensor's samples that arrive in one read."""
 
