@@ -14,7 +14,6 @@ from pathlib import Path
 from typing import Any
 
 import rclpy
-import rclpy.duration
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosbags.interfaces import QosDurability
@@ -22,6 +21,7 @@ from rosgraph_msgs.msg import Clock
 
 from wimu_ros.bag.reader import BagReader
 from wimu_ros.bag.recorder import QUEUE_DEPTH, message_class
+from wimu_ros.nodes.qos import SHUTDOWN_ACK_WAIT, not_acked_line, wait_for_acks
 
 CLOCK_TOPIC = '/clock'
 
@@ -125,10 +125,10 @@ class Player:
             sent += 1
         return sent
 
-    def flush(self, timeout: float = 2.0) -> None:
-        """Wait (bounded) until reliable subscribers acknowledged everything sent."""
-        for pub in self._pubs.values():
-            pub.wait_for_all_acked(rclpy.duration.Duration(seconds=timeout))
+    def flush(self, timeout: float = SHUTDOWN_ACK_WAIT) -> list[str]:
+        """Wait until reliable subscribers acknowledged everything sent, ``timeout`` s at
+        most in all (``nodes.qos.wait_for_acks``); returns the topics not acknowledged."""
+        return wait_for_acks(self._pubs.values(), timeout)
 
 
 def play(path: str | Path, patterns: Sequence[str] | None = None, rate: float = 1.0,
@@ -167,7 +167,9 @@ def play(path: str | Path, patterns: Sequence[str] | None = None, rate: float = 
                 sent = player.play_once(stop)
                 if not loop or sent == 0:
                     break
-            player.flush()
+            late = player.flush()
+            if late:
+                (warn or log or (lambda text: None))('wimu play: ' + not_acked_line(late))
             counts = dict(player.counts)
             skipped = reader.skipped_summary()
             if skipped and log:

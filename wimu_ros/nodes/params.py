@@ -187,7 +187,8 @@ def run_nodes(factories: Sequence[Callable[[], Any]], args=None, events: bool = 
     """Init rclpy, build the nodes, spin them on one executor until Ctrl-C or SIGTERM.
 
     A bad parameter is refused with one line and exit status 2. At the end each node's
-    ``close()`` (links, bags, summary log) runs while the context is still valid.
+    ``close()`` (links, bags, summary log) runs while the context is still valid, then
+    ``flush_nodes`` waits (bounded) for reliable subscribers to acknowledge the tail.
     """
     import sys
 
@@ -214,12 +215,26 @@ def run_nodes(factories: Sequence[Callable[[], Any]], args=None, events: bool = 
             close = getattr(node, 'close', None)
             if close:
                 close()
+        if nodes and rclpy.ok():
+            flush_nodes(nodes)
         executor.shutdown()
         for node in nodes:
             node.destroy_node()
         if rclpy.ok():
             rclpy.shutdown()
     return 0
+
+
+def flush_nodes(nodes: Sequence[Any]) -> None:
+    """At shutdown, once the nodes are closed (no more messages): wait for every reliable
+    subscriber to acknowledge what the nodes published (``qos.wait_for_acks``, bounded in
+    all), warning once when the wait ends with topics not acknowledged."""
+    from wimu_ros.nodes.qos import not_acked_line, wait_for_acks
+
+    pubs = [pub for node in nodes for pub in node.publishers if pub.topic_name != '/parameter_events']
+    late = wait_for_acks(pubs)
+    if late:
+        nodes[0].get_logger().warning(not_acked_line(late))
 
 
 def run_node(factory: Callable[[], Any], args=None, events: bool = True) -> int:

@@ -13,3 +13,36 @@ REFERENCE_QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
 
 DIAGNOSTICS_QOS = 10
 """/diagnostics (driver and orientation nodes): a status a second, only the newest matter."""
+
+SHUTDOWN_ACK_WAIT = 10.0
+"""s, in all: at shutdown a node (``params.run_nodes``) and ``wimu play`` wait up to this long
+for their reliable subscribers to acknowledge every message published, so that a subscriber a
+couple of seconds behind (a loaded machine) still gets the tail; a writer that goes at once
+loses what that subscriber has not acknowledged yet. 10 s, not 5: a subscriber stalled
+(SIGSTOP) during a burst of 4 x 200 samples and resumed at the driver's stop still missed
+whole topics after 5 s in 3 of about 8 runs (Fast DDS asks again at its heartbeats, every
+3 s), in none of 8 at 10 s (test_shutdown_acks, idle and beside a CPU hog). Only a subscriber that is stuck or killed
+makes a node wait that long; one that closes is unmatched at once."""
+
+
+def wait_for_acks(publishers, timeout: float = SHUTDOWN_ACK_WAIT) -> list[str]:
+    """Wait until the reliable subscribers of ``publishers`` have acknowledged every message
+    (rclpy ``Publisher.wait_for_all_acked``), at most ``timeout`` s in all; returns the topics
+    still not acknowledged by then (best-effort ones never wait)."""
+    import time
+
+    from rclpy.duration import Duration
+
+    deadline = time.monotonic() + timeout
+    late = []
+    for pub in publishers:
+        left = max(0.0, deadline - time.monotonic())
+        if not pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9))):
+            late.append(pub.topic_name)
+    return late
+
+
+def not_acked_line(late: list[str], timeout: float = SHUTDOWN_ACK_WAIT) -> str:
+    """The shutdown warning for ``wait_for_acks``' late topics."""
+    return (f'shutdown: {len(late)} topic(s) not acknowledged by every reliable subscriber in '
+            f'{timeout:g} s, a subscriber behind may lose their last messages: ' + ', '.join(late))
