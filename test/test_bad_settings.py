@@ -132,6 +132,29 @@ def test_wimu_calibrate_bad_parameter_exits_2(ros_env):
         assert res.returncode == 2 and words in res.stderr, res.stderr
 
 
+def test_wimu_calibrate_refuses_a_port_that_does_not_exist(tmp_path, ros_env):
+    """--port is a device path that must exist (no pyserial URL): one line naming the option
+    (the parameter for the node), exit 2, nothing written; where no port is read (--from-bag,
+    --source sim) it is not looked at."""
+    from conftest import run_cli
+    expected = ('is not allowed: expected the path of an existing serial device (e.g. /dev/ttyUSB0, '
+                '/dev/rfcomm0, a pty); pyserial URLs are not taken')
+    for port, source in ((str(tmp_path / 'ttyUSB9'), 'serial'), ('loop://', 'serial'),
+                         ('socket://127.0.0.1:9', 'serial'), (str(tmp_path / 'rfcomm9'), 'shimmer3')):
+        rc, err = run_cli(['calibrate', '--source', source, '--port', port, '--out', str(tmp_path / 'c.yaml')])
+        assert rc == 2 and err == f'wimu calibrate: error: argument --port: {port!r} {expected}\n', err
+    assert not (tmp_path / 'c.yaml').exists()
+    res = subprocess.run([sys.executable, '-m', 'wimu_ros.nodes.calibrate', '--ros-args', '-p',
+                          f'port:={tmp_path / "ttyUSB9"}'], text=True, env=ros_env, capture_output=True,
+                         timeout=60, cwd=REPO, stdin=subprocess.DEVNULL)
+    assert res.returncode == 2, res.stderr
+    assert res.stderr.strip().splitlines() == [f"[FATAL] parameter 'port' = '{tmp_path / 'ttyUSB9'}' {expected}"]
+    # --from-bag reads no port: its own error (the bag), not the port's
+    rc, err = run_cli(['calibrate', '--method', 'ellipsoid', '--port', 'loop://', '--from-bag',
+                       str(tmp_path / 'none.bag'), '--prefix', '/wimu/forearm', '--out', str(tmp_path / 'c.yaml')])
+    assert rc == 1 and '--port' not in err and 'none.bag' in err, err
+
+
 def _ellipsoid_file(tmp_path: Path) -> tuple[Path, dict]:
     rng = np.random.default_rng(3)
     d = cal.shimmer_default()

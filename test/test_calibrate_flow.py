@@ -422,13 +422,24 @@ def test_a_driver_source_calibration_cannot_open_is_refused_by_name(tmp_path, ca
 
 
 def test_a_missing_serial_port_fails_naming_the_port(tmp_path, capsys):
-    """The registry's serial link retries a missing port; the calibration waits --timeout s
-    for it, then fails in one line after the link's own message naming the port."""
+    """A port that does not exist is refused at start in one line naming --port (exit 2:
+    test_bad_settings); one that exists but is silent: the calibration waits --timeout s
+    for samples, then fails in one line naming the source and --timeout."""
     args = cli.build_parser().parse_args(['calibrate', '--source', 'serial', '--port', str(tmp_path / 'ttyNONE'),
                                           '--timeout', '0.5', '--calibration-dir', str(tmp_path)])
-    assert cmd.run(args, scripted(''), io.StringIO()) == 1
+    assert cmd.run(args, scripted(''), io.StringIO()) == 2
     err = capsys.readouterr().err
-    assert f'serial port {tmp_path}/ttyNONE: cannot open (does not exist)' in err, err
+    assert err.strip().splitlines() == [f"wimu calibrate: error: argument --port: '{tmp_path}/ttyNONE' is not "
+                                        'allowed: expected the path of an existing serial device (e.g. '
+                                        '/dev/ttyUSB0, /dev/rfcomm0, a pty); pyserial URLs are not taken'], err
+    master, slave = os.openpty()
+    try:
+        args.port = os.ttyname(slave)
+        assert cmd.run(args, scripted(''), io.StringIO()) == 1
+    finally:
+        os.close(master)
+        os.close(slave)
+    err = capsys.readouterr().err
     assert err.strip().splitlines()[-1] == ('calibration failed: --source serial: nothing received in 0.5 s '
                                              '(--timeout; the link says why above)'), err
     assert list(tmp_path.iterdir()) == []

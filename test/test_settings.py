@@ -3,6 +3,8 @@ config/wimu.yaml are derived from the declarations and cannot drift from them; a
 value is refused with the same words in every entry point (one line, exit 2)."""
 from __future__ import annotations
 
+import os
+
 import pytest
 import yaml
 
@@ -250,10 +252,17 @@ def test_simulator_and_calibrate_nodes_start_with_the_config_file(ros_env, tmp_p
     calib = subprocess.run([sys.executable, '-m', 'wimu_ros.nodes.calibrate', '--ros-args', '--params-file',
                             str(CONFIG)], env=ros_env, capture_output=True, text=True, timeout=120, cwd=REPO,
                            stdin=subprocess.DEVNULL)
-    # the parameters are taken (exit 2 would be a refused one); then the serial port is missing,
-    # or, where /dev/ttyUSB0 exists, the closed input aborts: exit 1 either way
-    assert calib.returncode == 1 and 'not allowed' not in calib.stderr, calib.stderr
-    assert 'calibration failed' in calib.stderr or 'calibration aborted' in calib.stderr, calib.stderr
+    # the parameters are taken; then the serial port /dev/ttyUSB0 is refused by name when it
+    # does not exist (checked once they are: exit 2, that one line), or, where it exists,
+    # the closed input aborts (exit 1)
+    if os.path.exists('/dev/ttyUSB0'):
+        assert calib.returncode == 1 and 'not allowed' not in calib.stderr, calib.stderr
+        assert 'calibration aborted' in calib.stderr, calib.stderr
+    else:
+        assert calib.returncode == 2, calib.stderr
+        assert calib.stderr.strip().splitlines()[-1].startswith(
+            "[FATAL] parameter 'port' = '/dev/ttyUSB0' is not allowed: expected the path of an existing serial device")
+        assert calib.stderr.count('not allowed') == 1, calib.stderr
 
 
 @pytest.mark.parametrize('params, argv, window, heading_deg', [

@@ -277,10 +277,29 @@ def calibrate_live(args, inp: TextIO, out: TextIO) -> int:
     return 0
 
 
+PORT_EXPECTED = ('expected the path of an existing serial device (e.g. /dev/ttyUSB0, '
+                 '/dev/rfcomm0, a pty); pyserial URLs are not taken')
+"""What a refused ``--port`` (parameter ``port``) is told."""
+
+
+def port_missing(args) -> bool:
+    """True when the live calibration's source reads a serial device by path (``Source.
+    device_path``) and ``--port`` names none that exists: refused at start in one line (the
+    link would only retry it)."""
+    import os
+    return (not args.from_bag and SOURCES.entry(args.source).device_path
+            and not os.path.exists(args.port))
+
+
 def run(args, inp: Optional[TextIO] = None, out: Optional[TextIO] = None) -> int:
-    """Entry point (default stdin/stdout): 0 written, 1 aborted or refused (message on stderr)."""
+    """Entry point (default stdin/stdout): 0 written, 1 aborted or refused (message on
+    stderr), 2 a ``--port`` that does not exist."""
     inp = sys.stdin if inp is None else inp
     out = sys.stdout if out is None else out
+    if port_missing(args):
+        print(f'wimu calibrate: error: argument --port: {args.port!r} is not allowed: {PORT_EXPECTED}',
+              file=sys.stderr)
+        return 2
     try:
         if args.from_bag:
             return _from_bag(args, out)

@@ -388,7 +388,9 @@ class DriverSettings(Settings):
                                    "source shimmer3: one 'PORT:NAME' per unit (a Bluetooth serial port each)")
     shimmer3_timeout: float = setting(1.0, 'source shimmer3: seconds to wait for an ack or a response '
                                       '(doubles after each failure, up to 8)', limit=limits.TIMEOUT_S)
-    port: str = setting('/dev/ttyUSB0', 'serial device of the base station (or a pyserial URL)')
+    port: str = setting('/dev/ttyUSB0', 'path of the serial device of the base station (a tty, a pty, '
+                        '/dev/rfcommN; not a pyserial URL): the driver retries it until it exists, '
+                        'wimu calibrate refuses a path that does not exist')
     baud: int = setting(115200, 'serial baud rate', choices=BAUDS)
     sf_host: str = setting('127.0.0.1', 'SerialForwarder host')
     sf_port: int = setting(9002, 'SerialForwarder TCP port', limit=limits.PORT)

@@ -24,6 +24,9 @@ class Source:
     protocol: str                 # its default protocol: a key of core.protocols.PROTOCOLS
     help: str
     make_link: Callable[[Any], Any]
+    device_path: bool = False
+    """Reads a serial device by its path (the ``port`` setting; for shimmer3 the driver's
+    ``shimmer3_ports``): ``wimu calibrate`` refuses a ``--port`` that does not exist."""
 
 
 def _serial(node):
@@ -55,11 +58,11 @@ def _shimmer3(node):
 
 
 SOURCES = Registry('source', (
-    Source('serial', 'wimu', 'TinyOS base station on a serial port (`port`, `baud`)', _serial),
+    Source('serial', 'wimu', 'TinyOS base station on a serial port (`port`, `baud`)', _serial, True),
     Source('sf', 'wimu', 'TinyOS SerialForwarder over TCP (`sf_host`, `sf_port`)', _sf),
     Source('sim', 'wimu', 'the simulated arm, frames fed directly (no pty)', _sim),
     Source('shimmer3', 'shimmer3', 'Shimmer3 units over Bluetooth serial, one port each '
-           '(`shimmer3_ports`)', _shimmer3),
+           '(`shimmer3_ports`)', _shimmer3, True),
 ))
 
 

@@ -14,7 +14,7 @@ import argparse
 import sys
 from typing import Optional
 
-from wimu_ros.commands.calibrate import add_arguments, run
+from wimu_ros.commands.calibrate import PORT_EXPECTED, add_arguments, port_missing, run
 from wimu_ros.core.settings import CalibrationSettings
 
 NODE_NAME = 'wimu_calibrate'
@@ -66,6 +66,10 @@ def main(argv: Optional[list[str]] = None) -> int:
             _ros_parameters(args, ros_argv)
         except SystemExit as exc:
             return int(exc.code or 0)
+    if port_missing(args):
+        print(f"[FATAL] parameter 'port' = {args.port!r} is not allowed: {PORT_EXPECTED}",
+              file=sys.stderr, flush=True)
+        return 2
     try:
         return run(args)
     except KeyboardInterrupt:
