@@ -6,6 +6,7 @@ import socket
 import threading
 import tty
 
+import numpy as np
 import pytest
 
 from conftest import wait_for
@@ -32,6 +33,7 @@ class Collector:
         self.core = core
         core.log = self.log
         self.readings = []
+        self.reads: list[tuple[int, float]] = []
         self.logs: list[tuple[str, str]] = []
         self.lock = threading.RLock()
 
@@ -42,6 +44,11 @@ class Collector:
     def on_packet(self, packet: bytes, rx_time: float) -> None:
         with self.lock:
             self.readings += self.core.feed_packet(packet, rx_time)
+
+    def on_packets(self, packets: list, rx_time: float) -> None:
+        with self.lock:
+            self.reads.append((len(packets), rx_time))
+            self.readings += self.core.feed_packets(packets, rx_time)
 
     def log(self, level: str, msg: str) -> None:
         with self.lock:
@@ -236,5 +243,32 @@ def test_driver_core_through_sf_link():
         assert wait_for(lambda: len(col.numbers(2)) == 3)
         assert col.numbers(2) == [65534, 65535, 1]
         assert col.core.health[2].lost == 1
+    finally:
+        link.stop()
+
+
+def test_sf_link_gives_one_read_together_stamped_as_one():
+    """The driver's SerialForwarder source (links.registry) hands the packets of one socket
+    read over together (on_packets -> DriverCore.feed_packets): a burst held up by a stall is
+    stamped a period apart ending at the read, as from a serial port, not 1 us apart."""
+    from wimu_ros.links.registry import SOURCES
+
+    packets = b''.join(sf_encode(encode_am(WIMU.encode(2, 0x80, n, -50, [2048] * 3, [0] * 3)))
+                       for n in range(1, 9))
+    server = TinySfServer([packets])
+    col = Collector(DriverCore(DriverSettings.for_sensors({2: 'forearm'}, rate_hz=20.0), WIMU))
+    col.cfg = {'sf_host': '127.0.0.1', 'sf_port': server.port}
+    col._log = col.log
+    link = SOURCES['sf'].make_link(col)
+    link.start()
+    try:
+        assert wait_for(lambda: len(col.numbers(2)) == 8)
+        assert col.numbers(2) == list(range(1, 9)) and sum(n for n, _ in col.reads) == 8
+        k = 0
+        for n, rx in col.reads:   # (one read in practice: 8 packets in one send on loopback)
+            stamps = [r.stamp for r in col.readings[k:k + n]]
+            k += n
+            assert stamps[-1] == rx and np.allclose(np.diff(stamps), 0.05, atol=1e-9), stamps
+        assert max(n for n, _ in col.reads) > 1, col.reads
     finally:
         link.stop()

@@ -99,6 +99,11 @@ class _LinkHost:
             readings = self.core.feed_packet(packet, rx_time)
         self.sink.put([self.to_sample(r) for r in readings], rx_time)
 
+    def on_packets(self, packets: list, rx_time: float) -> None:
+        with self.lock:
+            readings = self.core.feed_packets(packets, rx_time)
+        self.sink.put([self.to_sample(r) for r in readings], rx_time)
+
     def on_readings(self, readings) -> None:
         self.sink.put([self.to_sample(r) for r in readings], time.time())
 

@@ -6,7 +6,7 @@ A new source is one module plus one ``Source`` line here; the driver's
 ``source`` parameter takes its choices from ``SOURCES``. Link classes are
 imported only when their source is used (pyserial, sockets, the simulator).
 ``make_link(node)`` gets the driver node, whose ``cfg`` holds the parameters
-and whose callbacks (``on_bytes``, ``on_packet``, ``on_readings``, ``_log``)
+and whose callbacks (``on_bytes``, ``on_packet`` / ``on_packets``, ``on_readings``, ``_log``)
 receive what the link reads.
 """
 from __future__ import annotations
@@ -36,7 +36,8 @@ def _serial(node):
 
 def _sf(node):
     from wimu_ros.links.sf import SfLink
-    return SfLink(node.cfg['sf_host'], node.on_packet, node._log, port=int(node.cfg['sf_port']))
+    return SfLink(node.cfg['sf_host'], node.on_packet, node._log, port=int(node.cfg['sf_port']),
+                  on_packets=getattr(node, 'on_packets', None))
 
 
 def _sim(node):

@@ -1,12 +1,14 @@
 """SerialForwarder TCP client: handshake, then length-prefixed packets to ``on_bytes``.
 
 ``on_bytes(packet, rx_time)`` receives one deframed packet per call (dispatch +
-AM header + payload): feed it to ``DriverCore.feed_packet``.
+AM header + payload): feed it to ``DriverCore.feed_packet``; given ``on_packets(packets,
+rx_time)`` instead receives the packets of one socket read together (``DriverCore.
+feed_packets``: stamped as one read, so a burst after a stall goes a period apart).
 """
 from __future__ import annotations
 
 import socket
-from typing import Optional
+from typing import Callable, Optional
 
 from ..core.framing import SF_DEFAULT_PORT, SF_HANDSHAKE, FrameError, SfDecoder, sf_check_handshake, sf_encode
 from .reconnect import LogFn, OnBytes, ReconnectingReader
@@ -19,9 +21,11 @@ class SfLink(ReconnectingReader):
 
     def __init__(self, host: str, on_bytes: OnBytes, log: Optional[LogFn] = None,
                  port: int = SF_DEFAULT_PORT, connect_timeout: float = 2.0,
-                 read_timeout: float = 0.2, **backoff: float):
+                 read_timeout: float = 0.2, on_packets: Optional[Callable[[list, float], None]] = None,
+                 **backoff: float):
         super().__init__(self._on_chunk, log, **backoff)
         self.on_packet = on_bytes
+        self.on_packets = on_packets
         self.host = host
         self.port = int(port)
         self.connect_timeout = connect_timeout
@@ -79,8 +83,13 @@ class SfLink(ReconnectingReader):
         return {k: v for k, v in (('truncated_frame', self.truncated), ('zero_length', zero)) if v}
 
     def _on_chunk(self, data: bytes, rx_time: float) -> None:
-        for packet in self._decoder.feed(data):
-            self.packets += 1
+        packets = self._decoder.feed(data)
+        self.packets += len(packets)
+        if self.on_packets is not None:
+            if packets:
+                self.on_packets(packets, rx_time)
+            return
+        for packet in packets:
             self.on_packet(packet, rx_time)
 
     def send(self, packet: bytes) -> None:

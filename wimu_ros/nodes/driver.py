@@ -233,6 +233,12 @@ class DriverNode(Node):
             readings = self.core.feed_packet(packet, rx_time)
         self.publish(readings)
 
+    def on_packets(self, packets: list, rx_time: float) -> None:
+        """The packets of one SerialForwarder read, stamped as one read."""
+        with self.lock:
+            readings = self.core.feed_packets(packets, rx_time)
+        self.publish(readings)
+
     def on_readings(self, readings) -> None:
         """Readings decoded by a link's own core (Shimmer3: one thread per unit)."""
         with self.publish_lock:
