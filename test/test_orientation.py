@@ -292,6 +292,37 @@ def test_fused_without_gyro_falls_back_to_ecompass():
     assert r.valid
 
 
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2 ** 32 - 1), st.sampled_from([1, 4]), st.lists(st.integers(1, 60), min_size=1, max_size=5))
+def test_fused_batch_fallback_rows_are_the_ecompass_batch_bit_for_bit(seed, n_hist, chunks):
+    """``fused`` batches (their ecompass solved at the fallback rows only) give at every row
+    without a usable gyro what ``ecompass`` batches over all the rows give, bit for bit (its
+    history also takes the rows VQF ran on), and VQF's quaternion elsewhere."""
+    rng = np.random.default_rng(seed)
+    n = sum(chunks)
+    R = Rotation.from_rotvec(np.cumsum(rng.normal(0, 0.05, (n, 3)), axis=0)).as_matrix()
+    a = np.einsum('nji,j->ni', R, [0.0, 0.0, G0]) + rng.normal(0, 0.05, (n, 3))
+    m = np.einsum('nji,j->ni', R, frames.earth_field(64.0)) + rng.normal(0, 1e-7, (n, 3))
+    g = rng.normal(0, 0.3, (n, 3))
+    g[rng.random(n) < 0.3] = np.nan  # no gyro: the fallback
+    a[rng.random(n) < 0.1] = np.nan
+    f, e = make_method('fused', history_size=n_hist), make_method('ecompass', history_size=n_hist)
+    outs, k = [], 0
+    for c in chunks:
+        outs.append((f.batch(a[k:k + c], m[k:k + c], g[k:k + c], 0.01), e.batch(a[k:k + c], m[k:k + c], None, 0.01)))
+        k += c
+    k = 0
+    for (fo, eo), c in zip(outs, chunks):
+        fb = fo['fallback']
+        assert np.all(fb[~np.all(np.isfinite(g[k:k + c]), axis=1)])  # every row without a gyro
+        k += c
+        for key in ('quat', 'pitch', 'yaw', 'roll', 'valid'):
+            assert fo[key][fb].tobytes() == eo[key][fb].tobytes(), key
+        assert fo['quat6d'][fb].tobytes() == eo['quat'][fb].tobytes()
+        assert np.all(fo['mag_delta'][fb] == 0.0)
+        assert np.allclose(np.linalg.norm(fo['quat'][~fb], axis=1), 1.0)
+
+
 EXTREME = st.sampled_from([0.0, 1e-300, -1e-5, 3e-5, 9.8, -9.8, 1e100, 1e300, np.nan, np.inf, -np.inf])
 
 

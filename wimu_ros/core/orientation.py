@@ -722,12 +722,25 @@ class FusedMethod:
         dts = _dt_rows(dt, n)
         acc_ok = _finite_rows(acc, n)
         mag_ok = _finite_rows(mg, n)
-        out = self._ecompass.batch(acc, mg, None, dts)
         use = _finite_rows(gy, n, MAX_GYRO) & np.isfinite(dts) & (dts >= 0)
         if self._vqf is None:  # dt 0 cannot start VQF: rows before the first dt > 0 fall back
             started = np.flatnonzero(use & (dts > 0))
             use[:started[0] if started.size else n] = False
         fallback = ~use
+        # the ecompass (``EcompassMethod.batch``): its history takes every row, its solution
+        # is needed at the fallback rows only (row by row, so the same numbers there)
+        ec = self._ecompass
+        a_mean, a_cnt = ec._acc.means(acc, acc_ok)
+        m_mean, m_cnt = ec._mag.means(mg, mag_ok)
+        if fallback.all():
+            out = ec._solve(a_mean, a_cnt > 0, m_mean, m_cnt > 0)
+        else:  # the rows VQF takes get all of these below
+            out = {'quat': np.zeros((n, 4)), 'pitch': np.zeros(n), 'yaw': np.zeros(n), 'roll': np.zeros(n),
+                   'valid': np.zeros(n, dtype=bool)}
+            if fallback.any():
+                part = ec._solve(a_mean[fallback], a_cnt[fallback] > 0, m_mean[fallback], m_cnt[fallback] > 0)
+                for key, val in part.items():
+                    out[key][fallback] = val
         out['quat6d'] = out['quat'].copy()
         out['mag_delta'] = np.zeros(n)
         if np.any(use):
