@@ -41,13 +41,13 @@ def _header(stamp_ns: int, frame: str):
 
 def write_lab_bag(path: Path, ch: sc.TwoSegmentData, storage: str = 'sqlite3', imu_topic: str = 'imu/data_raw',
                   mag: bool = True, offsets=(0.0, 0.0), receive=None, orientation=False,
-                  scale=(1.0, 1.0, 1.0), drop=None) -> None:
+                  scale=(1.0, 1.0, 1.0), drop=None, drift=(0.0, 0.0)) -> None:
     """A two-sensor bag as ``ros2 bag record`` of other IMUs' drivers writes it: receive (log)
     times LATENCY s after each sample (``receive``: a function of the sample time instead),
     header stamps on each sensor's own clock (``offsets`` s added), frame ids ``imu_link``,
     the IMU's own orientation in the message when ``orientation`` (or on ``imu/data``); ``scale``:
     the (gyro, accel, mag) numbers times these (another unit); ``drop`` (prefix, t0, t1): that
-    sensor sends nothing from t0 to t1 s."""
+    sensor sends nothing from t0 to t1 s; ``drift``: each sensor's clock runs this much (relative) fast."""
     T = TS.types
     plugin = StoragePlugin.MCAP if storage == 'mcap' else StoragePlugin.SQLITE3
     with Writer(path, version=8, storage_plugin=plugin) as w:
@@ -59,11 +59,11 @@ def write_lab_bag(path: Path, ch: sc.TwoSegmentData, storage: str = 'sqlite3', i
         own = orientation or imu_topic == 'imu/data'
         for k, t in enumerate(ch.t.tolist()):
             log = int(round(1e9 * (T0 + (receive(t) if receive else t + LATENCY))))
-            for p, off, g, a, m, R in zip((PA, PB), offsets, (ch.gyr_a, ch.gyr_b), (ch.acc_a, ch.acc_b),
-                                          (ch.mag_a, ch.mag_b), (ch.R_a, ch.R_b)):
+            for p, off, dr, g, a, m, R in zip((PA, PB), offsets, drift, (ch.gyr_a, ch.gyr_b), (ch.acc_a, ch.acc_b),
+                                              (ch.mag_a, ch.mag_b), (ch.R_a, ch.R_b)):
                 if drop is not None and p == drop[0] and drop[1] <= t < drop[2]:
                     continue
-                h = _header(int(round(1e9 * (T0 + t + off))), 'imu_link')
+                h = _header(int(round(1e9 * (T0 + t * (1.0 + dr) + off))), 'imu_link')
                 q = sc.Rotation.from_matrix(R[k]).as_quat() if own else (0.0, 0.0, 0.0, 1.0)
                 msg = T[IMU](header=h, orientation=T['geometry_msgs/msg/Quaternion'](
                     x=q[0], y=q[1], z=q[2], w=q[3]),
@@ -177,6 +177,40 @@ def test_sensors_sharing_a_clock_off_the_receive_clock_keep_their_timing(chain, 
     assert f'{PB}/imu/data_raw: header.stamp 6.996 s ahead' in r.stderr and '(the same clock)' in r.stderr
     for p in (PA, PB):
         assert np.allclose(outputs(tmp_path / 'out.bag', p)[1], outputs(reference, p)[1], rtol=0, atol=1e-6)
+
+
+def test_a_drifting_clock_is_followed(chain, reference, tmp_path):
+    """B's clock 3 s ahead and running 3000 ppm fast (90 ms over the 30 s): the warning says how
+    far it drifted, and the pairing follows it batch by batch (the constant offset of the start
+    left B's last samples paired 90 ms off: RMSE after 10 s 1.6 deg against 1.0 now)."""
+    write_lab_bag(tmp_path / 'in.bag', chain, offsets=(0.0, 3.0), drift=(0.0, 3e-3))
+    r = process(tmp_path / 'in.bag', tmp_path / 'out.bag')
+    assert f'{PB}/imu/data_raw: header stamps drift -' in r.stderr and 'the pairing followed it' in r.stderr
+    assert rmse_after(chain, tmp_path / 'out.bag') < rmse_after(chain, reference) + 0.3
+
+
+def test_clock_aligner_follows_a_drift_and_shares_a_clock():
+    """core.clocks on batches: a sensor 3 s ahead whose clock runs 200 ppm fast gets, batch
+    by batch, the smallest receive - stamp of that batch as its shift; a second sensor on the
+    same clock (offsets within 20 ms) takes the first one's shift every time; a host-stamped
+    one (4 ms latency) stays unmoved; a batch of fewer than FOLLOW_SAMPLES leaves the shift."""
+    from wimu_ros.core.clocks import FOLLOW_SAMPLES, ClockAligner
+    ca = ClockAligner()
+    rng = np.random.default_rng(0)
+    t = np.arange(0.0, 600.0, 0.01)
+    recv = np.round((T0 + t + 0.004 + np.abs(rng.normal(0, 0.003, len(t)))) * 1e9).astype(np.int64)
+    own = np.round((T0 + 3.0 + t * (1 + 200e-6)) * 1e9).astype(np.int64)
+    host = np.round((T0 + t) * 1e9).astype(np.int64)
+    for k, sl in enumerate([slice(a, a + 2000) for a in range(0, len(t), 2000)]):
+        got = ca.shift('a', own[sl], recv[sl]), ca.shift('b', own[sl] + 5_000_000, recv[sl]), ca.shift('h', host[sl], recv[sl])
+        first = int(np.min(recv[:200] - own[:200])) if k == 0 else None
+        want = first if k == 0 else int(np.min(recv[sl] - own[sl]))
+        assert got == (want, want, 0), k
+    last = ca.clocks['a'].shift_ns
+    assert abs(last - (-3.0 - 598.0 * 200e-6 + 0.004) * 1e9) < 2e6  # the drift's 0.12 s followed
+    assert ca.shift('a', own[-FOLLOW_SAMPLES + 1:] - 50_000_000, recv[-FOLLOW_SAMPLES + 1:]) == last
+    assert [n.split(':')[0] for n in ca.notes] == ['a', 'b'] and '(the same clock)' in ca.notes[1]
+    assert len(ca.drift_notes()) == 2 and 'the pairing followed it' in ca.drift_notes()[0]
 
 
 def test_receive_times_that_are_no_clock_move_nothing(chain, reference, tmp_path):

@@ -193,7 +193,7 @@ class ProcessReport:
 
 
 IMU_ROW = np.dtype([('sec', '<i4'), ('nanosec', '<u4'), ('stamp', '<i8'), ('log_time', '<i8'),
-                    ('frame', '<i4'), ('angular_velocity', '<f8', (3,)),
+                    ('frame', '<i4'), ('shift', '<i8'), ('angular_velocity', '<f8', (3,)),
                     ('angular_velocity_covariance', '<f8', (9,)), ('linear_acceleration', '<f8', (3,)),
                     ('linear_acceleration_covariance', '<f8', (9,))])
 """One input IMU message: what the orientation needs and what imu/data copies from it."""
@@ -297,11 +297,8 @@ class SensorTrack:
             mags['magnetic_field'][g.index] = cdr_fast.vec3_of(g.rec, 'magnetic_field')
         if not self.units_checked:
             self._check_units(imus, mags)
-        if self.clocks is not None:
-            shift = self.clocks.shift(self.source, imus['stamp'], imus['log_time'])
-            if shift:
-                imus['stamp'] += shift
-                mags['stamp'] += shift
+        if self.clocks is not None:  # the pairs' stamps downstream; pairing and dt on the sensor's own
+            imus['shift'] = self.clocks.shift(self.source, imus['stamp'], imus['log_time'])
         self._pair(kinds, imus, mags)
 
     def add_samples(self, s: wr.SampleArrays, log_times: np.ndarray) -> bool:
@@ -362,7 +359,7 @@ class SensorTrack:
         out.update(accel=accel, mag=mag_v, gyro=gyro, dt=dts)
         if 'fallback' in out:
             self.fallbacks += int(np.count_nonzero(out['fallback']))
-        out['stamp'] = stamp
+        out['stamp'] = stamp + imu['shift']  # on the receive clock where the sensor's own is off (core.clocks)
         out['log_time'] = imu['log_time']
         out['imu'] = imu
         self.count += len(stamp)

@@ -21,8 +21,11 @@ system's synchronised units, a host clock set wrong) keep their relative timing
 exactly. Receive times that do not advance with the stamps (a bag converted from a file,
 every log time the moment of writing) are no clock: nothing is moved then.
 
-What it cannot see: a drifting clock (a constant offset is taken from the first
-samples; a crystal's 50 ppm is 0.09 s after 30 min, `drift_note` reports it at the end).
+A moved sensor's clock may drift (a crystal's 50 ppm is 0.09 s after 30 min): every later
+batch of at least FOLLOW_SAMPLES samples moves its shift to that batch's smallest receive -
+stamp, so the pairing follows it; the shift is applied to the stamps the pairs go downstream
+with (the constraint, the joint merge), never to the pairing of a sensor's own topics or its dt.
+``drift_notes`` reports a clock that drifted more than DRIFT_NOTE_S at the end.
 """
 from __future__ import annotations
 
@@ -39,6 +42,10 @@ SAME_S = 0.02
 
 LEARN = 200
 """Samples of a sensor's first batch its offset is measured on."""
+
+FOLLOW_SAMPLES = 50
+"""A later batch of at least this many samples moves a moved sensor's shift to its smallest
+receive - stamp (a drifting clock is followed; sensors sharing a clock follow the first)."""
 
 MIN_SAMPLES = 10
 """Fewer first samples than this decide nothing (no shift)."""
@@ -63,6 +70,8 @@ class SensorClock:
     """receive - stamp (its minimum over the first samples), None: not measured."""
     last_offset_s: Optional[float] = None
     """the same over the latest batch (``observe``)."""
+    leader: Optional[str] = None
+    """the sensor whose shift this one shares (the same clock), None: its own."""
     first_t: float = 0.0
     last_t: float = 0.0
     """s: the stamps of the first and the latest batch's last sample."""
@@ -85,9 +94,13 @@ class ClockAligner:
         c = self.clocks.get(name)
         if c is not None:
             if len(stamps):
-                c.last_offset_s = float(np.min(recv - stamps)) * 1e-9
+                lag = int(np.min(recv - stamps))
+                c.last_offset_s = lag * 1e-9
                 c.last_t = float(stamps[-1]) * 1e-9
-            return c.shift_ns
+                if (c.shift_ns and c.leader is None and len(stamps) >= FOLLOW_SAMPLES
+                        and abs(lag - c.shift_ns) <= TOLERANCE_S * 1e9):
+                    c.shift_ns = lag  # a drifting clock followed batch by batch
+            return self.clocks[c.leader].shift_ns if c.leader else c.shift_ns
         c = self.clocks[name] = SensorClock(name)
         if len(stamps) < MIN_SAMPLES:
             return 0
@@ -108,6 +121,7 @@ class ClockAligner:
         shared = [o for o in self.clocks.values() if o is not c and o.shift_ns and o.offset_s is not None
                   and abs(o.offset_s - c.offset_s) <= SAME_S]
         c.shift_ns = shared[0].shift_ns if shared else int(lag.min())
+        c.leader = (shared[0].leader or shared[0].name) if shared else None
         side = 'ahead of' if c.offset_s < 0 else 'behind'
         self.notes.append(f'{name}: header.stamp {abs(c.offset_s):.3f} s {side} the bag\'s receive times (a clock of its '
                           f'own): paired with the other sensors on the receive clock (stamps moved by '
@@ -124,6 +138,8 @@ class ClockAligner:
             moved = c.last_offset_s - c.offset_s
             if abs(moved) > DRIFT_NOTE_S:
                 out.append(f'{c.name}: header stamps drift {moved * 1e3:+.0f} ms against the receive times '
-                           f'over the recording (its clock {-moved / max(c.last_t - c.first_t, 1e-9) * 1e6:+.0f} ppm against them? '
-                           'the pairing with other sensors used the offset of the start)')
+                           f'over the recording (its clock {-moved / max(c.last_t - c.first_t, 1e-9) * 1e6:+.0f} ppm '
+                           'against them?)' + ('; the pairing followed it' if c.shift_ns and not c.leader else
+                                               '; the pairing used the stamps as they are' if not c.shift_ns else
+                                               f'; the pairing followed {c.leader}\'s'))
         return out
