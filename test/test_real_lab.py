@@ -300,3 +300,17 @@ def test_fused_after_a_dropout_batch_equals_update_and_keeps_heading_and_bias():
     three.batch(acc[2000:2001], None, gyr[2000:2001], dt[2000:2001])
     assert np.allclose(before, gyr[0], atol=np.radians(0.2))  # learned at rest
     assert np.allclose(three._vqf.getBiasEstimate()[0], before, rtol=0, atol=np.radians(0.01))  # kept
+
+
+def test_calibrate_axes_reads_imu_data_too(chain, tmp_path):
+    """`wimu calibrate-axes` on a bag with only imu/data (before: '--prefix /lab/a: ... has no
+    /lab/a/imu/data_raw', exit 2): the axes printed are those of the same samples on imu/data_raw."""
+    lines = []
+    for name, topic in (('raw', 'imu/data_raw'), ('data', 'imu/data')):
+        write_lab_bag(tmp_path / name, chain, imu_topic=topic, mag=False)
+        r = subprocess.run([sys.executable, '-m', 'wimu_ros.cli', 'calibrate-axes', str(tmp_path / name),
+                            '--prefix', PA, '--prefix', PB, '--joint', 'hinge'],
+                           capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0, r.stderr
+        lines.append(r.stdout)
+    assert lines[0] == lines[1] and 'hinge axes of a -> b' in lines[0]

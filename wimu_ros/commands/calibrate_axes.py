@@ -41,15 +41,16 @@ def read_pair(bag: Path, prefixes: list[str]) -> tuple[np.ndarray, list[np.ndarr
 
     if not bag.exists():
         raise InputError(f'{bag}: no such bag')
-    topics = [rd.prefix_topic(p, rd.DATA_RAW) for p in prefixes]
     try:
         bag_reader = rd.BagReader(bag)
     except (OSError, ValueError) as exc:
         raise InputError(str(exc)) from None
     with bag_reader as reader:
+        # P/imu/data_raw, else a sensor_msgs/Imu P/imu/data (reader.imu_input, as wimu process)
+        topics = [rd.imu_input(reader.topics, p) or rd.prefix_topic(p, rd.DATA_RAW) for p in prefixes]
         for p, t in zip(prefixes, topics):
             if t not in reader.topics:
-                have = ', '.join(rd.imu_prefixes(reader.topics)) or 'none'
+                have = ', '.join(rd.imu_prefixes(reader.topics) + rd.data_only_prefixes(reader.topics)) or 'none'
                 raise InputError(f'--prefix {p}: {bag} has no {t} (IMU prefixes in it: {have})')
         data: dict[str, tuple[list, list, list]] = {t: ([], [], []) for t in topics}
         for topic, _, t, msg in reader.messages(topics):
