@@ -213,6 +213,20 @@ def test_clock_aligner_follows_a_drift_and_shares_a_clock():
     assert len(ca.drift_notes()) == 2 and 'the pairing followed it' in ca.drift_notes()[0]
 
 
+def test_clock_aligner_decides_on_the_first_batch_long_enough():
+    """A sensor whose first batch holds fewer than MIN_SAMPLES samples (it starts at the end of
+    one of wimu process's chunks) is decided on its next batch, not left unmoved for good."""
+    from wimu_ros.core.clocks import MIN_SAMPLES, ClockAligner
+    ca = ClockAligner()
+    t = np.arange(0.0, 30.0, 0.01)
+    recv = np.round((T0 + t + 0.004) * 1e9).astype(np.int64)
+    own = np.round((T0 + 3.0 + t) * 1e9).astype(np.int64)
+    k = MIN_SAMPLES - 1
+    assert ca.shift('a', own[:k], recv[:k]) == 0
+    assert ca.shift('a', own[k:k + 2000], recv[k:k + 2000]) == int(np.min(recv[k:k + 200] - own[k:k + 200]))
+    assert abs(ca.clocks['a'].shift_ns + 2.996e9) < 1e6 and len(ca.notes) == 1
+
+
 def test_receive_times_that_are_no_clock_move_nothing(chain, reference, tmp_path):
     """A bag converted from files: every receive time within 0.1 s (the moment of writing), B's
     stamps 3 s off: nothing is moved (a note says why), as before."""

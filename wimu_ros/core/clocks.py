@@ -101,9 +101,9 @@ class ClockAligner:
                         and abs(lag - c.shift_ns) <= TOLERANCE_S * 1e9):
                     c.shift_ns = lag  # a drifting clock followed batch by batch
             return self.clocks[c.leader].shift_ns if c.leader else c.shift_ns
-        c = self.clocks[name] = SensorClock(name)
         if len(stamps) < MIN_SAMPLES:
-            return 0
+            return 0  # too few to decide: decided on a later, longer batch
+        c = self.clocks[name] = SensorClock(name)
         s, r = stamps[:LEARN], recv[:LEARN]
         lag = r - s
         span_s, span_r = float(s.max() - s.min()), float(r.max() - r.min())
