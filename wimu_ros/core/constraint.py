@@ -1087,7 +1087,8 @@ class ChainCorrector:
         would release now), or None where the bulk form would not give what ``push`` gives."""
         if (self.mode != 'magfree' or self.mag_prefixes or self.holding or not len(rows)
                 or any(v is None for v in self.last_pushed.values())
-                or any(not j.has_axes or j.no_gyro or j._axes_job is not None for j in self.joints.values())
+                or any(not j.has_axes or j.no_gyro or j._axes_job is not None or j._quick
+                       for j in self.joints.values())  # (_quick: a restart's short first window, row by row)
                 or any(len(q) > self.s.max_queue for q in self.queues.values())
                 or min(self.s.window, self.s.hinge_window) < 0.5 / self.s.data_rate):
             return None  # (a window that short: ``add``'s clock check could fire on pairs not taken)
