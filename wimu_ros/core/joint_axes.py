@@ -110,9 +110,9 @@ axis median 2.1 -> 1.3 deg, worst 5.6 -> 3.7 deg), and costs little where it doe
 synthetic chains of ``core.twoseg.make_chain`` with the axes 10 or 20 deg off perpendicular:
 at most +0.1 deg; ``benchmarks/joint_axes.py``)."""
 ROBUST_PASSES = 2
+"""Reweighted passes of the elbow fit with the soft-L1 weights 1 / sqrt(1 + (r / 2 rms)^2)."""
 SE_WINDOW = 1.0
 """s: lags of the residuals' autocorrelation counted in ``axis_sd_deg`` (Newey-West weights)."""
-"""Reweighted passes of the elbow fit with the soft-L1 weights 1 / sqrt(1 + (r / 2 rms)^2)."""
 MIN_LEVER = 0.02
 """m: the elbow seen closer than this from a sensor does not decide a sign."""
 MIN_SHOULDER_FIT = 0.3
@@ -704,6 +704,7 @@ def estimate_elbow_axes(gyr_a, gyr_b, acc_a, acc_b, rate_hz, quat_a=None, quat_b
     j1, j2, d0, d1, c, sol = best
     res = _elbow_residual(Ra, Rb, tau, j1, j2, d0, d1, c)
     rms = float(np.sqrt(np.mean(res ** 2)))
+    prior = 0.0
     if rms > 0:
         # the carrying-angle prior (its weight: a row worth the whole window's residual scale
         # over CARRY_PRIOR), then soft-L1 by reweighting (the prior row stays quadratic)
@@ -717,7 +718,7 @@ def estimate_elbow_axes(gyr_a, gyr_b, acc_a, acc_b, rate_hz, quat_a=None, quat_b
     J = _elbow_jac(Ra, Rb, tau, _basis(j1), _basis(j2))(np.array([0, 0, 0, 0, d0, d1, c], float))
     excitation, _ = _excitation(J, 4, ELBOW_FULL_SENSITIVITY)
     step = int(use[1] - use[0]) if len(use) > 1 else 1
-    sd = _axis_sd(J, res, prior if rms > 0 else 0.0, int(round(SE_WINDOW * rate / step)))
+    sd = _axis_sd(J, res, prior, int(round(SE_WINDOW * rate / step)))
     # signs from the elbow's position seen from each sensor (all samples, full rate)
     R_ab = _relative(Ra_all, Rb_all, d0 + d1 * inp.tau(np.arange(n)))
     seg = _longest_run(good)
