@@ -145,6 +145,7 @@ def play(path: str | Path, patterns: Sequence[str] | None = None, rate: float = 
     ``delay``: then wait that many seconds more. Returns messages published per topic.
     """
     stop = stop or threading.Event()
+    warn = warn or log or (lambda text: None)
     context = rclpy.Context()
     rclpy.init(context=context, signal_handler_options=rclpy.SignalHandlerOptions.NO)
     try:
@@ -157,7 +158,7 @@ def play(path: str | Path, patterns: Sequence[str] | None = None, rate: float = 
                     wait_for_subscribers, stop, min_subscribers):
                 short = player.short_of_subscribers(min_subscribers)
                 if short:
-                    (warn or log or (lambda text: None))(
+                    warn(
                         f'wimu play: {len(short)} topic(s) short of {min_subscribers} subscriber(s) after '
                         f'{wait_for_subscribers:g} s, starting anyway: '
                         + ', '.join(f'{t} ({n} of {min_subscribers})' for t, n in short.items()))
@@ -169,7 +170,7 @@ def play(path: str | Path, patterns: Sequence[str] | None = None, rate: float = 
                     break
             late = player.flush()
             if late:
-                (warn or log or (lambda text: None))('wimu play: ' + not_acked_line(late))
+                warn('wimu play: ' + not_acked_line(late))
             counts = dict(player.counts)
             skipped = reader.skipped_summary()
             if skipped and log:

@@ -95,9 +95,7 @@ class _LinkHost:
         self.sink.put([self.to_sample(r) for r in readings], rx_time)
 
     def on_packet(self, packet: bytes, rx_time: float) -> None:
-        with self.lock:
-            readings = self.core.feed_packet(packet, rx_time)
-        self.sink.put([self.to_sample(r) for r in readings], rx_time)
+        self.on_packets([packet], rx_time)
 
     def on_packets(self, packets: list, rx_time: float) -> None:
         with self.lock:

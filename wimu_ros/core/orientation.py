@@ -598,6 +598,9 @@ class FusedMethod:
         self._vqf: Optional[vqf.VQF] = None
         self._ts: Optional[float] = None
         self._last_gyro: Optional[Vec3] = None
+        self._max_gap = MAX_GAP
+        """s: a dt longer than this is a dropout (``pairing.MAX_GAP``, or GAP_PERIODS sample
+        times; set with the filter)."""
         self._yaw6 = 0.0
         """rad: the 6D output is VQF's turned by this about the vertical (set after a dropout)."""
         self._heading_from: Optional[np.ndarray] = None
@@ -615,12 +618,9 @@ class FusedMethod:
     def _filter(self, dt: float) -> vqf.VQF:
         if self._vqf is None:
             self._ts = float(self.sample_time if self.sample_time is not None else dt)
+            self._max_gap = max(MAX_GAP, GAP_PERIODS * self._ts)
             self._vqf = vqf.VQF(self._ts, **self.vqf_params)
         return self._vqf
-
-    def _max_gap(self) -> float:
-        """s: a dt longer than this is a dropout (``pairing.MAX_GAP``, GAP_PERIODS sample times)."""
-        return max(MAX_GAP, GAP_PERIODS * self._ts)
 
     def _restart(self) -> None:
         """After a dropout: VQF starts again (its inclination from the next accelerometer
@@ -689,7 +689,7 @@ class FusedMethod:
             return res
         started = self._vqf is not None
         f = self._filter(dt)
-        if started and dt > self._max_gap():
+        if started and dt > self._max_gap:
             self._restart()
             dt = self._ts
         if self.gyro_sampling == 'instant':
@@ -747,7 +747,7 @@ class FusedMethod:
             started = self._vqf is not None
             f = self._filter(float(dts[use][0]))
             d_use = dts[use].copy()
-            gaps = np.flatnonzero(d_use > self._max_gap())
+            gaps = np.flatnonzero(d_use > self._max_gap)
             if not started:
                 gaps = gaps[gaps > 0]
             d_use[gaps] = self._ts

@@ -229,9 +229,7 @@ class DriverNode(Node):
         self.publish(readings)
 
     def on_packet(self, packet: bytes, rx_time: float) -> None:
-        with self.lock:
-            readings = self.core.feed_packet(packet, rx_time)
-        self.publish(readings)
+        self.on_packets([packet], rx_time)
 
     def on_packets(self, packets: list, rx_time: float) -> None:
         """The packets of one SerialForwarder read, stamped as one read."""

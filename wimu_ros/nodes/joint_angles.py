@@ -115,11 +115,11 @@ class JointAnglesNode(Node):
         """Mounting file, start window and capture services (module docstring)."""
         self.mounting_file = cfg['mounting_file']
         core_mounting.scipy_rotation()  # imported now: a capture must not stall the callbacks for it
-        core_mounting.check_posture_setting(self.chain, cfg['reference_posture_deg'],
-                                            "parameter 'reference_posture_deg'")
         joints = JointSettings.from_values(cfg)   # the rules of wimu process's too (core.settings)
+        core_mounting.check_posture_setting(self.chain, joints.reference_posture_deg,
+                                            "parameter 'reference_posture_deg'")
         self.posture = core_mounting.Posture.of_settings(joints)
-        self.max_motion_deg = float(cfg['reference_max_motion_deg'])
+        self.max_motion_deg = float(joints.reference_max_motion_deg)
         window = joints.capture_window
         file_there = bool(self.mounting_file) and Path(self.mounting_file).exists()
         if self.definition == 'paper' and (file_there or window):
