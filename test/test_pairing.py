@@ -1,4 +1,6 @@
 """IMU/magnetometer pairing and the dt rule (core/pairing.py)."""
+import pytest
+
 from wimu_ros.core.pairing import DtRule, Pairer
 
 
@@ -151,3 +153,21 @@ def test_add_batch_regular_stream_is_vectorised(monkeypatch):
     got = _in_bulk(pr, ev, [17, 40, 41, 77])
     assert [s for s, _, _ in got] == [10 * k for k in range(50)]
     assert all(m is not None for _, _, m in got)
+
+
+def test_receive_stamps_one_rule_for_packets_and_samples():
+    """receive_stamps: packets of one sample each are stamped as one packet of as many
+    samples (the rule has no branch of its own for one packet), room left for packets lost
+    inside the read when it fits after the last stamp, none when it does not."""
+    from wimu_ros.core.pairing import receive_stamps
+    for last in (float('-inf'), 4.55, 4.95, 5.2, 3.0):
+        for n in (1, 2, 5):
+            assert receive_stamps([n], [3], 5.0, 10.0, last) == pytest.approx(
+                receive_stamps([1] * n, [0] * n, 5.0, 10.0, last), abs=1e-12)
+    # 2 samples, 2 packets of 1 lost, 1 sample: the gap's room, ending at the read
+    assert receive_stamps([2, 1], [7, 2], 5.0, 10.0, float('-inf')) == pytest.approx([4.6, 4.7, 5.0])
+    # the room would start before the last stamp (4.65): a period apart without it
+    assert receive_stamps([2, 1], [0, 2], 5.0, 10.0, 4.65) == pytest.approx([4.8, 4.9, 5.0])
+    # read too soon: each 1 us after the one before, the last at the read
+    assert receive_stamps([1, 1, 1], [0, 0, 0], 5.0, 10.0, 4.95) == pytest.approx(
+        [4.950001, 4.950002, 5.0], abs=1e-9)

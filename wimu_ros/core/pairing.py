@@ -232,29 +232,36 @@ def receive_stamps(counts: list[int], lost: list[int], rx_time: float, rate_hz: 
     apart without it. Each stamp is then kept after the one before (``receive_stamp``; the
     first after ``last``). Stamped 1 us apart instead of a period, the first sample after a
     stall carried the stall's whole time as its dt and the gyro turned by its rate over it."""
-    m = len(counts)
-    if m == 1:
-        starts, end = [0], counts[0] - 1
-    else:
-        starts = [0] * m
-        for i in range(1, m):
-            starts[i] = starts[i - 1] + counts[i - 1] + lost[i] * counts[i]
-        end = starts[-1] + counts[-1] - 1
-        if end != sum(counts) - 1:
-            first = rx_time - end / rate_hz
-            if not set_back(first, last) and first < last + RECEIVE_STEP:  # no room for the gap
-                starts = [0] * m
-                for i in range(1, m):
-                    starts[i] = starts[i - 1] + counts[i - 1]
-                end = starts[-1] + counts[-1] - 1
+    starts, end = _sample_starts(counts, lost)
+    if end != sum(counts) - 1 and _too_soon(rx_time - end / rate_hz, last):  # no room for the gap
+        starts, end = _sample_starts(counts, None)
     stamps = []
     for start, n in zip(starts, counts):
         t0 = rx_time - (end - start) / rate_hz
         stamps += [t0 + k / rate_hz for k in range(n)] if n > 1 else [t0]
-    if not set_back(stamps[0], last) and stamps[0] < last + RECEIVE_STEP:
-        for j, stamp in enumerate(stamps):  # read too soon after the last stamp
+    if _too_soon(stamps[0], last):  # read too soon after the last stamp
+        for j, stamp in enumerate(stamps):
             last = stamps[j] = receive_stamp(stamp, last)
     return stamps
+
+
+def _sample_starts(counts: list[int], lost: Optional[list[int]]) -> tuple[list[int], int]:
+    """Each packet's first sample's place (in periods from the read's first sample), room left
+    for ``lost[i]`` packets of ``counts[i]`` samples before packet i > 0 (none for None), and
+    the last sample's place."""
+    starts, at = [0], counts[0]
+    for i in range(1, len(counts)):
+        n = counts[i]
+        if lost is not None:
+            at += lost[i] * n
+        starts.append(at)
+        at += n
+    return starts, at - 1
+
+
+def _too_soon(stamp: float, last: float) -> bool:
+    """``stamp`` is not RECEIVE_STEP after ``last`` and the clock was not set back."""
+    return not set_back(stamp, last) and stamp < last + RECEIVE_STEP
 
 
 class DtRule:
