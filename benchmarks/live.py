@@ -214,9 +214,21 @@ def driver_counts(statuses, sensors: dict[int, str]) -> dict[str, int]:
     return out
 
 
+TAKE_EVERY_S = 0.01
+"""The monitor takes what its sample subscriptions hold this often (``Monitor._spin``)."""
+
+
 class Monitor:
     """Raw subscriptions: per topic a list of (stamp_ns, received_ns); per sensor the driver's
-    latest 'samples received' (``driver_counts``) and when it came."""
+    latest 'samples received' (``driver_counts``) and when it came.
+
+    The sample topics (every ``imu/data``, ``joint_states``) are on a node of their own that no
+    executor spins: a thread takes everything they hold every TAKE_EVERY_S (``take_message``
+    until empty), with no executor wait-set rebuild and no callback per message. The DDS reader
+    stamps each sample as it arrives (the RMW's ``received_timestamp``), so when it is taken does
+    not change the latency measured; its queue (QOS: depth 1000) holds seconds of any topic.
+    ``/diagnostics`` (1 Hz) goes through a SingleThreadedExecutor as a message object.
+    """
 
     def __init__(self, sensors: dict[int, str]):
         names = list(sensors.values())
@@ -231,31 +243,45 @@ class Monitor:
         self.context = rclpy.Context()
         rclpy.init(context=self.context)
         self.node = rclpy.create_node('wimu_bench_monitor', context=self.context)
+        self.take_node = rclpy.create_node('wimu_bench_monitor_samples', context=self.context)
         qos = QOS   # the nodes' own (nodes/qos.py)
         self.lock = threading.Lock()
         self.data: dict[str, list[tuple[int, int]]] = defaultdict(list)
         self.topics = ['/arm/joint_states'] + [f'/wimu/{n}/imu/data' for n in names]
-        for topic in self.topics:
-            self.node.create_subscription(JointState if topic.startswith('/arm') else Imu, topic,
-                                          self._callback(topic), qos, raw=True)
+        self.subs = [(topic, self.take_node.create_subscription(
+            JointState if topic.startswith('/arm') else Imu, topic, lambda *_: None, qos, raw=True))
+            for topic in self.topics]
         self.samples: dict[str, tuple[float, int]] = {}
         self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag, DIAGNOSTICS_QOS)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
-        self._thread = threading.Thread(target=self._spin, daemon=True)
         self._stop = threading.Event()
-        self._thread.start()
+        self._threads = [threading.Thread(target=self._spin, daemon=True),
+                         threading.Thread(target=self._spin_diagnostics, daemon=True)]
+        for t in self._threads:
+            t.start()
 
     def _spin(self) -> None:
+        """Take every sample subscription until empty, every TAKE_EVERY_S."""
+        while True:
+            stop = self._stop.wait(TAKE_EVERY_S)
+            for topic, sub in self.subs:
+                rows = []
+                with sub.handle:
+                    take = sub.handle.take_message
+                    msg_type = sub.msg_type
+                    while (got := take(msg_type, True)) is not None:
+                        data, info = got
+                        rows.append((_stamp_ns(data), info['received_timestamp']))
+                if rows:
+                    with self.lock:
+                        self.data[topic] += rows
+            if stop:
+                return
+
+    def _spin_diagnostics(self) -> None:
         while not self._stop.is_set():
             self.executor.spin_once(timeout_sec=0.05)
-
-    def _callback(self, topic: str):
-        def on_message(data: bytes, info) -> None:
-            item = (_stamp_ns(data), int(info['received_timestamp']))
-            with self.lock:
-                self.data[topic].append(item)
-        return on_message
 
     def _on_diag(self, msg) -> None:
         now = time.time()
@@ -306,8 +332,10 @@ class Monitor:
 
     def close(self) -> None:
         self._stop.set()
-        self._thread.join(timeout=2.0)
+        for t in self._threads:
+            t.join(timeout=2.0)
         self.executor.shutdown()
+        self.take_node.destroy_node()
         self.node.destroy_node()
         self.context.try_shutdown()
 
