@@ -34,7 +34,7 @@ from wimu_ros.bag import writer as wr
 from wimu_ros.bag.typestore import WIMU_PACKET, has_type
 from wimu_ros.core import shimmer
 from wimu_ros.core.calibration import shimmer_default
-from wimu_ros.core.driver_core import DriverCore
+from wimu_ros.core.driver_core import DriverCore, ReadingArrays
 from wimu_ros.core.settings import DriverSettings, SessionSettings
 from wimu_ros.core.layout import PacketDecoder
 from wimu_ros.core.simulate import Session, default_duration, stream_sessions
@@ -78,7 +78,7 @@ def reference_orientation_topic(name: str) -> str:
 
 def write_session(out: str | Path, session: Session | Iterable[Session], t0: float = DEFAULT_T0,
                   storage: str = 'sqlite3', raw: bool = True, reference_orientations: bool = False,
-                  truth_file: str | Path | None = None) -> dict[str, int]:
+                  truth_file: str | Path | None = None, bulk: bool = True) -> dict[str, int]:
     """Write a session (or its consecutive chunks, in order) to a new bag; messages per topic.
 
     Bag (log) times equal the header stamps. One driver core decodes all
@@ -86,6 +86,8 @@ def write_session(out: str | Path, session: Session | Iterable[Session], t0: flo
     WimuPacket.msg is installed (silently skipped otherwise: see
     ``has_type(WIMU_PACKET)``). ``reference_orientations``, ``truth_file``:
     see the module docstring (the truth file is written from the first chunk).
+    ``bulk=False`` decodes wire item by wire item (``DriverCore.feed``, as the live driver
+    does) instead of a chunk's items at once (``DriverCore.feed_reads``): the same bag.
     """
     chunks = iter([session] if isinstance(session, Session) else session)
     first = next(chunks, None)
@@ -99,9 +101,10 @@ def write_session(out: str | Path, session: Session | Iterable[Session], t0: flo
     truth = truth_dict(first) if truth_file is not None else None
     chunks = itertools.chain([first], chunks)
     del first  # each chunk is freed once written
+    write = _write_chunk if bulk else _write_chunk_per_packet
     with wr.BagWriter(out, storage, durable=False) as bag:
         for part in chunks:
-            _write_chunk(bag, core, part, t0, joint_names, with_raw, reference_orientations)
+            write(bag, core, part, t0, joint_names, with_raw, reference_orientations)
             del part  # before the next chunk is simulated
         counts = dict(bag.counts)
     if truth is not None:
@@ -146,20 +149,76 @@ def truth_dict(session: Session) -> dict[str, Any]:
             'sensors': sensors, 'joint_axes': axes}
 
 
-def _write_chunk(bag: wr.BagWriter, core: DriverCore, part: Session, t0: float,
-                 joint_names: list[str], with_raw: bool, orientations: bool = False) -> None:
-    """One chunk's wire bytes through the driver core, with its reference joint states
-    (and the sensors' true orientations); serialised and written in bulk, in the order
-    the messages happen."""
+def _references(part: Session, t0: float, joint_names: list[str], orientations: bool
+                ) -> tuple[list[float], np.ndarray, list[bytes], dict[str, list[bytes]]]:
+    """A chunk's reference messages: (times, stamps ns, /reference/joint_states CDR, the
+    sensors' true orientations per sensor name: ``wr.imu_msg(stamp, name, None, None,
+    orientation=q)`` as CDR when ``orientations``)."""
     ref_t = [float(t) for t in part.t]
     ref_stamps = np.array([wr.seconds_to_ns(t0 + t) for t in ref_t], dtype=np.int64)
     refs = cdr_fast.joint_states(ref_stamps, joint_names, np.asarray(part.angles)) if ref_t else []
-    truth: dict[str, list[bytes]] = {}   # per sensor: wr.imu_msg(stamp, name, None, None, orientation=q)
+    truth: dict[str, list[bytes]] = {}
     if orientations and ref_t:
         for name, st in part.truth().items():
             truth[name] = cdr_fast.encode_list(cdr_fast.layout(wr.IMU, (name,)), len(ref_t), {
                 **cdr_fast.stamp_fields(ref_stamps), **cdr_fast.quat('orientation', Rotation.from_matrix(st.R).as_quat()),
                 'angular_velocity_covariance': COV_NOT_PROVIDED, 'linear_acceleration_covariance': COV_NOT_PROVIDED})
+    return ref_t, ref_stamps, refs, truth
+
+
+def _sample_messages(a: ReadingArrays) -> tuple[list[int], list[tuple[str, str, int, bytes]]]:
+    """Header stamps (ns) of driver-core readings and their sample messages (``wr.reading_messages``)."""
+    stamps = [wr.seconds_to_ns(t) for t in a.stamp.tolist()]
+    arrays = wr.SampleArrays(np.array(a.sensor, dtype=object), a.sensor, np.array(stamps, dtype=np.int64),
+                             a.accel, a.has_accel, a.gyro, a.has_gyro, a.mag, a.has_mag)
+    return stamps, wr.reading_messages(arrays)
+
+
+def _write_chunk(bag: wr.BagWriter, core: DriverCore, part: Session, t0: float,
+                 joint_names: list[str], with_raw: bool, orientations: bool = False) -> None:
+    """One chunk's wire bytes through the driver core in bulk (``DriverCore.feed_reads``: the
+    readings of every wire item, as ``feed`` of each gives them), with its reference joint
+    states (and the sensors' true orientations); serialised and written in bulk, in the order
+    ``_write_chunk_per_packet`` writes them (the messages as they happen)."""
+    item_t = np.array([item.t for item in part.wire], dtype=float)
+    if len(item_t) and np.any(np.diff(item_t) < 0):  # not in time order: the reference path places them
+        _write_chunk_per_packet(bag, core, part, t0, joint_names, with_raw, orientations)
+        return
+    ref_t, ref_stamps, refs, truth = _references(part, t0, joint_names, orientations)
+    a = core.feed_reads([item.data for item in part.wire], [t0 + item.t for item in part.wire])
+    stamps, samples = _sample_messages(a)
+    items: list[tuple[str, str, int, bytes]] = []
+    keys = []   # per message (slot: the wire item it comes before or with, 0 reference | 1 reading, index, order)
+    # a reference goes before the first wire item at or after its time (after all when none is)
+    slots = np.searchsorted(item_t, np.asarray(ref_t, dtype=float), side='left')
+    j = np.arange(len(ref_t))
+    for q, (name, msgs) in enumerate([(REFERENCE_TOPIC, refs)] + [(reference_orientation_topic(name), msgs)
+                                                                   for name, msgs in truth.items()]):
+        msgtype = wr.JOINT_STATE if q == 0 else wr.IMU
+        items += [(name, msgtype, t, m) for t, m in zip(ref_stamps.tolist(), msgs)]
+        keys.append((slots, np.zeros_like(j), j, np.full_like(j, q)))
+    k = np.arange(len(a))
+    if with_raw:
+        rows = np.flatnonzero(a.sample_index == 0)
+        packet_stamps = [stamps[i] for i in rows.tolist()]
+        items += [(wr.RAW_TOPIC, WIMU_PACKET, t, m) for t, m in
+                  zip(packet_stamps, wr.wimu_packet_messages(packet_stamps, a, rows))]
+        keys.append((a.read[rows], np.ones_like(rows), rows, np.zeros_like(rows)))
+    per = 1 + a.has_mag.astype(np.int64)          # reading_messages: [mag], data_raw per reading
+    of = np.repeat(k, per)
+    order = np.full(len(of), 2)
+    order[(np.cumsum(per) - per)[a.has_mag]] = 1
+    items += samples
+    keys.append((a.read[of], np.ones_like(of), of, order))
+    cols = [np.concatenate([np.asarray(key[c], dtype=np.int64) for key in keys]) for c in range(4)]
+    bag.write_many([items[i] for i in np.lexsort(cols[::-1]).tolist()])
+
+
+def _write_chunk_per_packet(bag: wr.BagWriter, core: DriverCore, part: Session, t0: float,
+                            joint_names: list[str], with_raw: bool, orientations: bool = False) -> None:
+    """``_write_chunk`` wire item by wire item (``DriverCore.feed``, as the live driver
+    decodes them): the reference it is checked against."""
+    ref_t, ref_stamps, refs, truth = _references(part, t0, joint_names, orientations)
     events: list[tuple[int, int]] = []   # (0 reference | 1 packet | 2 reading, index)
     readings, packets = [], []
     j = 0
@@ -176,8 +235,8 @@ def _write_chunk(bag: wr.BagWriter, core: DriverCore, part: Session, t0: float,
     events += [(0, k) for k in range(j, len(ref_t))]
     sample_msgs = iter(wr.reading_messages(readings))
     packet_stamps = [wr.seconds_to_ns(r.stamp) for r in packets]
-    packet_msgs = wr.wimu_packet_messages(packet_stamps, [r.frame_id for r in packets],
-                                          [r.packet for r in packets], [r.raw for r in packets])
+    packet_msgs = wr.wimu_packet_messages(packet_stamps, ReadingArrays.of(packets, [0] * len(packets)),
+                                          np.arange(len(packets)))
     items = []
     for kind, k in events:
         if kind == 0:

@@ -31,7 +31,7 @@ from rosbags.rosbag2.writer import WriterError
 
 from wimu_ros.bag.storages import STORAGES
 from wimu_ros.bag.typestore import WIMU_PACKET, has_type, typestore
-from wimu_ros.core.types import COV_NOT_PROVIDED, COV_ZERO, AmPacket, stamp_to_ns
+from wimu_ros.core.types import COV_NOT_PROVIDED, COV_ZERO, AmPacket, RawSample, stamp_to_ns
 
 BAG_VERSION = 8
 FLUSH_PERIOD = 0.5
@@ -716,15 +716,19 @@ def wimu_packet_msg(stamp: int, frame_id: str, pkt: AmPacket, raw: Any = None) -
     return store.types[WIMU_PACKET](**fields)
 
 
-def wimu_packet_messages(stamps: Sequence[int], frame_ids: Sequence[str], pkts: Sequence[AmPacket],
-                         raws: Sequence[Any]) -> list[bytes]:
-    """``wimu_packet_msg`` of many packets, serialised in bulk (the same bytes)."""
+def wimu_packet_messages(stamps: Sequence[int], readings: Any, rows: Sequence[int] | np.ndarray) -> list[bytes]:
+    """``wimu_packet_msg`` of the packets of rows ``rows`` of driver-core ``readings``
+    (``core.driver_core.ReadingArrays``: each row's packet record, frame id and sample
+    counts), stamped ``stamps`` (ns), serialised in bulk (the same bytes)."""
     from wimu_ros.bag import cdr_fast
 
     store = typestore()
     if not has_type(WIMU_PACKET):
         raise KeyError(f'{WIMU_PACKET}: msg_defs/WimuPacket.msg not found')
-    n = len(pkts)
+    rows = np.asarray(rows, dtype=np.int64)
+    n = len(rows)
+    pkts = [readings.packets[k] for k in rows.tolist()]
+    frame_ids = [readings.sensor[k] for k in rows.tolist()]
     fields = [(name, getattr(d[0], 'name', d[0]), d) for name, d in store.fielddefs[WIMU_PACKET][1]]
 
     def plain(kind: str, desc: tuple) -> bool:
@@ -736,30 +740,29 @@ def wimu_packet_messages(stamps: Sequence[int], frame_ids: Sequence[str], pkts: 
         return False
 
     if not all(plain(kind, d) or (kind == 'NAME' and name == 'header') for name, kind, d in fields):
-        return [bytes(store.serialize_cdr(wimu_packet_msg(s, f, p, r), WIMU_PACKET))
-                for s, f, p, r in zip(stamps, frame_ids, pkts, raws)]
-    vals = [_packet_values(0, '', p, r, with_header=False) for p, r in zip(pkts, raws)]
+        return [bytes(store.serialize_cdr(wimu_packet_msg(s, f, p, _raw_sample(readings, k)), WIMU_PACKET))
+                for s, f, p, k in zip(stamps, frame_ids, pkts, rows.tolist())]
+    vals = _packet_columns(pkts, readings, rows)
     columns: dict[str, Any] = {}
     seqs: list[list[np.ndarray]] = []
     for name, kind, d in fields:
         if kind == 'NAME':
             continue
+        v = vals.get(name)
         if kind == 'BASE':
             base = d[1][0]
             conv = bool if base == 'bool' else float if base.startswith('float') else int
-            columns[name] = np.array([conv(v.get(name) or 0) for v in vals])
+            columns[name] = np.zeros(n, dtype=conv) if v is None else np.asarray(v).astype(conv)
             continue
         if kind == 'ARRAY':  # as _field_value: the values, cut or padded with zeros
             length = d[1][1]
             col = np.zeros((n, length), dtype=_NUMPY_OF.get(d[1][0][1][0], np.float64))
-            for k, v in enumerate(vals):
-                x = v.get(name)
-                if x is not None and len(x):
-                    x = np.frombuffer(x, np.uint8) if isinstance(x, (bytes, bytearray)) else np.asarray(x)
-                    col[k, :min(length, len(x))] = x[:length]
+            if v is not None:
+                x = np.asarray(v)
+                col[:, :min(length, x.shape[1])] = x[:, :length]
             columns[name] = col
         else:
-            per = [_field_value(d, v.get(name)) for v in vals]
+            per = [_field_value(d, None if v is None else v[k]) for k in range(n)]
             seqs.append(per)
             columns[name] = per
     head = cdr_fast.stamp_fields(np.asarray(stamps, dtype=np.int64))
@@ -778,6 +781,34 @@ def wimu_packet_messages(stamps: Sequence[int], frame_ids: Sequence[str], pkts: 
         for k, m in zip(idx, cdr_fast.encode_list(lay, len(idx), part)):
             out[k] = m
     return out
+
+
+def _packet_columns(pkts: Sequence[AmPacket], readings: Any, rows: np.ndarray) -> dict[str, Any]:
+    """``_packet_values`` of many packets by the same names, as columns (n,) / (n, 3) / lists;
+    the counts of each row's sample (zeros where it has none, as ``()`` fills them)."""
+    src = [p.src for p in pkts]
+    payloads = [p.payload for p in pkts]
+    vals: dict[str, Any] = {
+        'node_id': src, 'src': src, 'dest': [p.dest for p in pkts], 'group': [p.group for p in pkts],
+        'length': [p.length for p in pkts], 'am_type': [p.am_type for p in pkts],
+        'dispatch': [p.dispatch for p in pkts], 'payload': payloads, 'data': payloads,
+        'packet_number': readings.packet_number[rows],
+        'rssi': np.where(readings.has_rssi[rows], readings.rssi[rows], -128),
+        'samples_per_packet': readings.samples_per_packet[rows]}
+    for name in ('accel', 'mag', 'gyro'):
+        vals[name] = vals[f'{name}_counts'] = getattr(readings, f'raw_{name}')[rows]
+        vals[f'has_{name}'] = getattr(readings, f'has_{name}')[rows]
+    return vals
+
+
+def _raw_sample(readings: Any, k: int) -> RawSample:
+    """Row k of driver-core ``readings`` as the RawSample ``wimu_packet_msg`` takes."""
+    def vec(name: str) -> np.ndarray | None:
+        return getattr(readings, f'raw_{name}')[k] if getattr(readings, f'has_{name}')[k] else None
+
+    return RawSample(int(readings.node_id[k]), int(readings.packet_number[k]),
+                     int(readings.rssi[k]) if readings.has_rssi[k] else None, vec('accel'), vec('mag'), vec('gyro'),
+                     sample_index=int(readings.sample_index[k]), samples_per_packet=int(readings.samples_per_packet[k]))
 
 
 def am_packet_from_msg(msg: Any) -> AmPacket:

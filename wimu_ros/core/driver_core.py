@@ -28,11 +28,11 @@ Time stamps (``stamp_source``):
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Callable, Optional
+from typing import Any, Callable, Optional, Sequence
 
 import numpy as np
 
-from .calibration import shimmer_default
+from .calibration import DefaultCalibration, shimmer_default
 from .health import HealthStatus, SensorHealth
 from .layout import PacketDecoder
 from .pairing import receive_stamp, receive_stamps
@@ -61,6 +61,104 @@ class Reading:
     gyro: Optional[np.ndarray]    # rad/s
     packet: Any                   # the protocol's packet record (TinyOS: AmPacket)
     raw: RawSample
+
+
+@dataclass
+class ReadingArrays:
+    """Readings as arrays, in order (``DriverCore.feed_reads``): row k is one Reading.
+
+    ``read``: the index of the read it came from; ``sensor`` its name (= frame_id).
+    Vectors (n, 3) with ``has_*`` False where the Reading has None (zeros there); ``rssi``
+    valid where ``has_rssi``; ``raw_*`` the sample's counts (``Reading.raw``, chip axes);
+    ``packets`` each reading's packet record (TinyOS: AmPacket).
+    """
+
+    read: np.ndarray
+    node_id: np.ndarray
+    sensor: list[str]
+    stamp: np.ndarray
+    packet_number: np.ndarray
+    rssi: np.ndarray
+    has_rssi: np.ndarray
+    sample_index: np.ndarray
+    samples_per_packet: np.ndarray
+    accel: np.ndarray
+    has_accel: np.ndarray
+    mag: np.ndarray
+    has_mag: np.ndarray
+    gyro: np.ndarray
+    has_gyro: np.ndarray
+    raw_accel: np.ndarray
+    raw_mag: np.ndarray
+    raw_gyro: np.ndarray
+    packets: list[Any]
+
+    def __len__(self) -> int:
+        return len(self.stamp)
+
+    @classmethod
+    def empty(cls, n: int) -> ReadingArrays:
+        ints = [np.zeros(n, dtype=np.int64) for _ in range(6)]
+        flags = [np.zeros(n, dtype=bool) for _ in range(4)]
+        vecs = [np.zeros((n, 3)) for _ in range(6)]
+        return cls(ints[0], ints[1], [''] * n, np.zeros(n), ints[2], ints[3], flags[0], ints[4], ints[5],
+                   vecs[0], flags[1], vecs[1], flags[2], vecs[2], flags[3], vecs[3], vecs[4], vecs[5], [None] * n)
+
+    @classmethod
+    def of(cls, readings: Sequence[Reading], reads: Sequence[int]) -> ReadingArrays:
+        """The arrays of Reading objects (``reads``: each one's read index)."""
+        a = cls.empty(len(readings))
+        for k, r in enumerate(readings):
+            a.read[k], a.node_id[k], a.sensor[k], a.stamp[k] = reads[k], r.node_id, r.sensor, r.stamp
+            a.packet_number[k], a.sample_index[k], a.samples_per_packet[k] = \
+                r.packet_number, r.sample_index, r.samples_per_packet
+            a.has_rssi[k] = r.rssi is not None
+            a.rssi[k] = r.rssi if r.rssi is not None else 0
+            for name in ('accel', 'mag', 'gyro'):
+                si, raw = getattr(r, name), getattr(r.raw, name)
+                getattr(a, 'has_' + name)[k] = si is not None
+                if si is not None:
+                    getattr(a, name)[k] = si
+                if raw is not None:
+                    getattr(a, 'raw_' + name)[k] = raw
+            a.packets[k] = r.packet
+        return a
+
+    @classmethod
+    def join(cls, parts: Sequence[ReadingArrays]) -> ReadingArrays:
+        """Several arrays as one, in read order (each read's rows in one part, in their order)."""
+        order = np.argsort(np.concatenate([p.read for p in parts]), kind='stable')
+        fields = {}
+        for name in cls.__dataclass_fields__:
+            cols = [getattr(p, name) for p in parts]
+            if isinstance(cols[0], list):
+                flat = [v for c in cols for v in c]
+                fields[name] = [flat[k] for k in order.tolist()]
+            else:
+                fields[name] = np.concatenate(cols)[order]
+        return cls(**fields)
+
+
+def _decoded(protocol: Any, records: list[Any], groups: dict[int, tuple[Any, list[int]]]) -> ReadingArrays:
+    """One-sample readings (counts only: ``feed_reads`` adds the rest) of ``records``, decoded
+    per ``bulk_key`` group at once (``decode_many``)."""
+    a = ReadingArrays.empty(len(records))
+    a.samples_per_packet[:] = 1
+    a.packets[:] = records
+    for key, pos in groups.values():
+        ix = np.asarray(pos)
+        got = protocol.decode_many(key, [records[k] for k in pos])
+        numbers, _ = got['packet_number']
+        a.packet_number[ix] = numbers.astype(np.int64)
+        if 'rssi' in got:
+            values, known = got['rssi']
+            a.rssi[ix] = np.where(known, values, 0).astype(np.int64)
+            a.has_rssi[ix] = known
+        for name in ('accel', 'mag', 'gyro'):
+            if name in got:
+                getattr(a, 'raw_' + name)[ix] = got[name][0]
+                getattr(a, 'has_' + name)[ix] = True
+    return a
 
 
 class _PacketClock:
@@ -148,9 +246,104 @@ class DriverCore:
     # ------------------------------------------------------------------ input
     def feed(self, data: bytes, rx_time: float) -> list[Reading]:
         """Serial bytes (any split) received at ``rx_time`` -> readings."""
+        return self._frames(self.deframer.feed(data), rx_time)
+
+    def feed_reads(self, datas: Sequence[bytes], rx_times: Sequence[float]) -> ReadingArrays:
+        """``feed`` of each read (bytes ``datas[i]`` received at ``rx_times[i]``) in turn, in
+        bulk: the same readings, as arrays, and the same state after (health, stamps, counts).
+
+        The reads' bytes are deframed at once (each frame belongs to the read holding its
+        closing flag). A read of one frame carrying one packet of a configured sensor that
+        the protocol decodes in bulk (``bulk_key``/``decode_many``: TinyOS, a single-sample
+        layout) with ``stamp_source: receive`` is decoded with the others of its layout at
+        once and calibrated per sensor at once; its health and stamp go by the same rules,
+        read by read, in order (``SensorHealth.packet``, ``receive_stamp``, as ``_stamped``
+        stamps a read of one one-sample packet). Any other read (several frames, an ack, a
+        packet that does not parse or decode, an unknown node id, the packet clock) goes
+        through ``feed``'s own path at its place. Calibrations other than the Shimmer2r
+        defaults convert per reading, as ``feed`` does (a matrix product of one row and of
+        many may round differently in the last bit). Log lines of rejected frames come
+        before the others of the reads (``feed``: in read order), and bytes before the
+        stream's first flag cut over several reads are one debug line, not one per read.
+        """
+        rx = [float(t) for t in rx_times]
+        if len(rx) != len(datas):
+            raise ValueError(f'feed_reads: {len(datas)} reads but {len(rx)} receive times')
+        base = self.deframer.bytes_in
+        ends = np.cumsum([len(d) for d in datas]) + base
+        frames = self.deframer.feed(b''.join(datas))
+        closing = np.fromiter((f.offset + f.size - 1 for f in frames), dtype=np.int64, count=len(frames))
+        by_read: dict[int, list] = {}
+        for frame, r in zip(frames, np.searchsorted(ends, closing, side='right').tolist()):
+            by_read.setdefault(r, []).append(frame)
+        bulk_key = getattr(self.protocol, 'bulk_key', None)
+        bulk = bulk_key is not None and self.stamp_source != 'packet'
+        plan: list[tuple[int, list, Any]] = []   # (read, frames, record or None: per packet)
+        records: list[Any] = []
+        groups: dict[int, tuple[Any, list[int]]] = {}   # id(key) -> (key, positions in records)
+        for r, fr in by_read.items():
+            record = None
+            if bulk and len(fr) == 1:
+                packet = self.protocol.frame_packet(fr[0])
+                if packet is not None:
+                    try:
+                        record = self.protocol.parse(packet)
+                    except PacketError:
+                        record = None
+                if record is not None:
+                    key = bulk_key(record) if self.protocol.sensor_id(record) in self.sensors else None
+                    if key is None:
+                        record = None
+                    else:
+                        groups.setdefault(id(key), (key, []))[1].append(len(records))
+                        records.append(record)
+            plan.append((r, fr, record))
+        fast = _decoded(self.protocol, records, groups)
+        nodes = [self.protocol.sensor_id(rec) for rec in records]
+        numbers, rssi = fast.packet_number.tolist(), fast.rssi.tolist()
+        known_rssi = fast.has_rssi.tolist()
+        stamps = fast.stamp
+        reads = fast.read
+        slow: list[ReadingArrays] = []
+        last_rx = self._last_rx
+        k = 0
+        for r, fr, record in plan:
+            if record is None:
+                readings = self._frames(fr, rx[r])
+                if readings:
+                    slow.append(ReadingArrays.of(readings, [r] * len(readings)))
+                continue
+            node = nodes[k]
+            self.health[node].packet(numbers[k], rssi[k] if known_rssi[k] else None, rx[r], 1)
+            stamps[k] = last_rx[node] = receive_stamp(rx[r], last_rx.get(node, -np.inf))
+            reads[k] = r
+            k += 1
+        fast.node_id[:] = nodes
+        fast.sensor = [self.sensors[n] for n in nodes]
+        for node in dict.fromkeys(nodes):
+            self._calibrate(fast, np.flatnonzero(fast.node_id == node), self._calibration(node))
+        return ReadingArrays.join([fast] + slow) if slow else fast
+
+    def _calibrate(self, a: ReadingArrays, ix: np.ndarray, cal: Any) -> None:
+        """SI units of the rows ``ix`` of ``a`` (one sensor's) from their counts: at once for
+        the Shimmer2r defaults (per element exact), else row by row as ``_record``."""
+        for raw, si, has, fn in ((a.raw_accel, a.accel, a.has_accel, cal.accel_si),
+                                 (a.raw_mag, a.mag, a.has_mag, cal.mag_si),
+                                 (a.raw_gyro, a.gyro, a.has_gyro, cal.gyro_si)):
+            rows = ix[has[ix]]
+            if not len(rows):
+                continue
+            if type(cal) is DefaultCalibration:
+                si[rows] = np.asarray(fn(raw[rows]), dtype=float)
+            else:
+                for j in rows.tolist():
+                    si[j] = self._convert(fn, [raw[j]])[0]
+
+    def _frames(self, frames: list, rx_time: float) -> list[Reading]:
+        """The readings of the frames of one read received at ``rx_time``."""
         read: list[Reading] = []
         parts: list[tuple] = []
-        for frame in self.deframer.feed(data):
+        for frame in frames:
             packet = self.protocol.frame_packet(frame)
             if packet is None:
                 self._count('ack_frames')

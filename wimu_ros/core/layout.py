@@ -224,6 +224,8 @@ class PacketDecoder:
     def __init__(self, layouts: dict[int, Layout], source: str = '<dict>'):
         self.layouts = dict(layouts)
         self.source = source
+        self._bulk = {am: lay for am, lay in self.layouts.items()   # decode_many's: one sample, a number always
+                      if not lay.sample_fields and all(f.unknown is None for f in lay.fields if f.name == 'packet_number')}
 
     @classmethod
     def from_config(cls, config: str | Path | dict | None = None) -> 'PacketDecoder':
@@ -278,6 +280,22 @@ class PacketDecoder:
                 am_type=pkt.am_type, sample_index=k, samples_per_packet=lay.samples, extra=v))
         return out
 
+    def bulk_layout(self, pkt: AmPacket) -> Layout | None:
+        """The layout ``decode_many`` decodes ``pkt`` by: its AM type's, when that has no
+        sample block and the payload fits it; None when ``decode`` must take the packet
+        (it then decodes it or says why not)."""
+        lay = self._bulk.get(pkt.am_type)
+        return lay if lay is not None and len(pkt.payload) == lay.size else None
+
+    @staticmethod
+    def decode_many(lay: Layout, payloads: list[bytes]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """The payloads of packets of one single-sample ``lay`` (``bulk_layout``), decoded at
+        once: per field name (values, known), values (n,) or (n, 3) floats in counts, known (n,)
+        False where the stored value is the field's ``unknown`` (``decode`` gives None there).
+        The same numbers as ``decode`` of each packet (``_values``)."""
+        rec = np.frombuffer(b''.join(payloads), dtype=lay.dtype, count=len(payloads))
+        return _values(rec, lay.fields, many=True)
+
     def encode(self, node_id: int, am_type: int, packet_number: int, rssi: int | None,
                accel=None, mag=None, gyro=None, *, dest: int = 0, group: int = 0x22,
                extra: dict | None = None) -> AmPacket:
@@ -300,13 +318,18 @@ class PacketDecoder:
                         am_type=am_type, payload=payload)
 
 
-def _values(rec, fields: tuple[FieldSpec, ...]) -> dict:
+def _values(rec, fields: tuple[FieldSpec, ...], many: bool = False) -> dict:
+    """A record's fields as counts (stored value * scale; the ``unknown`` value: None). ``many``:
+    ``rec`` is an array of records, each field (values, known) with the same numbers."""
     out: dict = {}
     for f in fields:
         if f.is_pad:
             continue
         raw = rec[f.name]
-        if f.count > 1:
+        if many:
+            known = raw != f.unknown if f.count == 1 and f.unknown is not None else np.ones(len(rec), bool)
+            out[f.name] = (np.asarray(raw, dtype=float) * f.scale, known)
+        elif f.count > 1:
             out[f.name] = np.asarray(raw, dtype=float) * f.scale
         elif f.unknown is not None and raw == f.unknown:
             out[f.name] = None

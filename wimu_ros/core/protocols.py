@@ -18,7 +18,10 @@ choices from it (``CHOICES``). An entry is driven by one of two cores (``core``)
   - ``parse(packet: bytes)``: a packet record, or ``PacketError`` (``reason``);
   - ``sensor_id(record) -> int``: the node id the sensor is known by;
   - ``decode(record) -> list[RawSample]``: its samples in counts, or
-    ``PacketError``.
+    ``PacketError``;
+  - optional, for ``DriverCore.feed_reads`` (many reads at once): ``bulk_key(record)``,
+    the group a record decodes in at once (None: ``decode`` only), and
+    ``decode_many(key, records)``, per field (values, known) arrays of one sample each.
 
 * ``units``: the Shimmer3 host protocol, where each unit is configured and
   streamed by a core of its own (``core.shimmer3_unit.Shimmer3UnitCore``, one
@@ -73,6 +76,15 @@ class TinyOsProtocol:
 
     def decode(self, record: AmPacket) -> list[RawSample]:
         return self.decoder.decode(record)
+
+    # optional, for DriverCore.feed_reads: many single-sample packets decoded at once
+    def bulk_key(self, record: AmPacket) -> Any:
+        """The group ``decode_many`` decodes ``record`` in (its layout), None: ``decode`` only."""
+        return self.decoder.bulk_layout(record)
+
+    def decode_many(self, key: Any, records: list[AmPacket]) -> dict[str, tuple[Any, Any]]:
+        """The records of one ``bulk_key`` decoded at once (``PacketDecoder.decode_many``)."""
+        return self.decoder.decode_many(key, [r.payload for r in records])
 
 
 def as_protocol(protocol: PacketProtocol | PacketDecoder) -> PacketProtocol:

@@ -1,0 +1,70 @@
+"""`wimu simulate`'s bulk path (DriverCore.feed_reads, arrays encoded at once) writes the bag
+the per-packet path writes (DriverCore.feed of each wire item, the live driver's decoding):
+the same files, byte for byte, for the simulator's protocols, rates, options and faults."""
+from __future__ import annotations
+
+import filecmp
+from pathlib import Path
+
+import pytest
+
+from wimu_ros.bag.reader import BagReader
+from wimu_ros.bag.simulated import REFERENCE_TOPIC, session_chunks, write_session
+from wimu_ros.core.simulate import Faults
+
+CASES = {
+    'free 20 Hz, accel + mag': dict(protocol='free', duration=7.0, rate_hz=20.0),
+    'elevation 50 Hz, gyro, drops': dict(protocol='elevation', duration=6.0, rate_hz=50.0, gyro=True,
+                                          faults=Faults(drop_prob=0.1), seed=3),
+    'cycle left, 3 sensors, heading': dict(protocol='cycle', duration=5.0, rate_hz=33.0, sensors=3, side='left',
+                                           heading=0.5),
+    'fast 100 Hz, garbage, bad CRC, outage': dict(protocol='free', speed='fast', duration=4.0, rate_hz=100.0,
+                                                  gyro=True, seed=2,
+                                                  faults=Faults(drop_prob=0.02, garbage_prob=0.05, bad_crc_prob=0.05,
+                                                                outages=((1.0, 1.3, 2),),
+                                                                weak_signal=((2.0, 2.5, -95.0),))),
+    'the lab: field, soft tissue, straps, trunk, hand': dict(protocol='free', speed='fast', duration=3.0,
+                                                             rate_hz=100.0, gyro=True, field_model='disturbed',
+                                                             soft_tissue=3.0, strap='random', trunk='walking',
+                                                             hand=True),
+    'hinge chain, static, 1 sensor at 7 Hz': dict(protocol='static', chain='hinge', duration=9.0, rate_hz=7.0,
+                                                   sensors=1, faults=Faults(drop_prob=0.3)),
+}
+
+
+def write(folder: Path, bulk: bool, case: dict, **options) -> dict[str, int]:
+    folder.mkdir()
+    case = dict(case)
+    chunks = session_chunks(case.pop('protocol'), case.pop('duration'), case.pop('rate_hz'), chunk_seconds=2.0,
+                            **case)
+    return write_session(folder / 'x.bag', chunks, bulk=bulk, **options)
+
+
+def same_folders(a: Path, b: Path) -> None:
+    names = sorted(p.name for p in a.iterdir())
+    assert names == sorted(p.name for p in b.iterdir())
+    match, mismatch, errors = filecmp.cmpfiles(a, b, names, shallow=False)
+    assert mismatch == [] and errors == [] and match == names
+
+
+@pytest.mark.parametrize('name', sorted(CASES))
+def test_bulk_bag_equals_per_packet_bag(tmp_path: Path, name: str) -> None:
+    case = CASES[name]
+    options = dict(reference_orientations=name.startswith('the lab'),
+                   storage='mcap' if 'garbage' in name else 'sqlite3', raw=not name.startswith('cycle'))
+    counts = write(tmp_path / 'bulk', True, case, truth_file=tmp_path / 'bulk' / 'truth.yaml', **options)
+    assert counts == write(tmp_path / 'each', False, case, truth_file=tmp_path / 'each' / 'truth.yaml', **options)
+    same_folders(tmp_path / 'bulk' / 'x.bag', tmp_path / 'each' / 'x.bag')
+    assert (tmp_path / 'bulk' / 'truth.yaml').read_bytes() == (tmp_path / 'each' / 'truth.yaml').read_bytes()
+    samples = round(case['duration'] * case['rate_hz'])
+    assert counts[REFERENCE_TOPIC] == samples
+    sensors = case.get('sensors', 2) + bool(case.get('trunk')) + bool(case.get('hand'))
+    faults = case.get('faults')
+    if faults is None:   # every packet arrives: one data_raw and mag per sample and sensor
+        assert sum(v for k, v in counts.items() if k.endswith('/data_raw')) == samples * sensors
+    else:
+        got = sum(v for k, v in counts.items() if k.endswith('/data_raw'))
+        assert 0 < got < samples * sensors
+    assert ('/wimu/raw' in counts) == options['raw']
+    with BagReader(tmp_path / 'bulk' / 'x.bag') as reader:   # a real bag, read back
+        assert reader.message_count == sum(counts.values()) == sum(1 for _ in reader.raw_messages())
