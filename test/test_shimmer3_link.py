@@ -296,3 +296,46 @@ def test_other_firmware_get_all_calibration_own_rate_and_no_start_ack():
     assert len(rig.lines('warn', 'stays at 51.200 Hz')) == 1
     assert len(rig.got[0]) >= 90
     assert abs(np.mean([np.linalg.norm(r.accel) for r in rig.got[0]]) - 9.81) < 0.03
+
+
+def _unit_core(stamp_source='receive'):
+    """A unit core configured by the inquiry and calibration blocks of a 51.2 Hz unit, streaming."""
+    inquiry = s3.Inquiry(640, 0x00210000, 1, s3.IMU_CHANNELS)
+    blocks = {k: s3.encode_calibration_block(s3.default_calibration(k, inquiry), k)
+              for k in ('accel', 'gyro', 'mag')}
+    core = Shimmer3UnitCore(1, 'upper_arm', '/dev/rfcomm0', 51.2, stamp_source=stamp_source)
+    core.configure(inquiry, blocks)
+    core.start_stream()
+    return core, s3.PacketLayout.from_channels(inquiry.channels)
+
+
+def _packets(layout, samples):
+    """Packet bytes of the unit's samples k (timestamp 640 k), then the next one's start (which
+    confirms the last packet: the stream takes a packet once the next one's first bytes came)."""
+    out = b''.join(s3.encode_packet(layout, 640 * k, {c: 100 for c in layout.channels}) for k in samples)
+    return out + s3.encode_packet(layout, 640 * (samples[-1] + 1), {c: 100 for c in layout.channels})[:4]
+
+
+def test_receive_stamps_leave_room_for_samples_the_timestamps_say_were_lost():
+    """Receive stamps of a Shimmer3 read are the driver's rule for its other links
+    (core.pairing.receive_stamps): a period apart ending at the read, room for the samples lost
+    inside it, so the sample after the gap gets the gap's time as its dt (before: each packet a
+    period before the next, the gap's two lost samples' time given to no sample, dt 0.0195 s)."""
+    from wimu_ros.core.pairing import DtRule
+    period = 640 / 32768
+    core, layout = _unit_core()
+    first = core.feed(_packets(layout, [0]), 10.0)
+    assert [r.stamp for r in first] == [10.0]
+    # a stall, then samples 1, 2, (3, 4 lost), 5, 6 read together at 10.2
+    burst = core.feed(_packets(layout, [1, 2, 5, 6])[4:], 10.2)
+    assert [r.packet_number for r in burst] == [1, 2, 5, 6]
+    assert [r.stamp for r in burst] == pytest.approx(10.2 - period * np.array([5, 4, 1, 0]), abs=1e-12)
+    dt = DtRule(51.2)
+    dts = [dt(t) for t in [10.0] + [r.stamp for r in burst]][1:]
+    assert dts[1:] == pytest.approx([period, 3 * period, period], abs=1e-12)
+    assert core.health.lost == 2
+    # the room does not fit after the last stamp (10.2): a period apart without it, ending at the read
+    soon = core.feed(_packets(layout, [7, 10])[4:], 10.25)
+    assert [r.stamp for r in soon] == pytest.approx([10.25 - period, 10.25], abs=1e-12)
+    # read too soon after the last stamp: 1 us after it
+    assert [r.stamp for r in core.feed(_packets(layout, [11])[4:], 10.25)] == pytest.approx([10.250001], abs=1e-9)

@@ -11,9 +11,11 @@ timestamps), resyncs and every rejected byte run.
 
 Stamps (``stamp_source``):
 
-* ``receive``: host receive time; the n packets of one read are spaced one
-  sample period apart, ending at the receive time, and stay strictly
-  increasing.
+* ``receive``: host receive time, by the rule of the driver's other links
+  (``core.pairing.receive_stamps``): the n packets of one read are spaced one
+  sample period apart, ending at the receive time, with room for the samples
+  the unit's timestamps say were lost inside the read (``TickClock``), so the
+  sample after such a gap gets the gap's time as its dt; strictly increasing.
 * ``packet``: the unit's 32768 Hz clock, unwrapped across its 24-bit wrap
   (512 s): anchor + ticks / 32768, the anchor being the receive time of the
   first sample; re-anchored (never backwards) when the stamp drifts more
@@ -28,7 +30,7 @@ import numpy as np
 from . import shimmer3 as s3
 from .driver_core import Reading
 from .health import ERROR, STALE, HealthStatus, SensorHealth
-from .pairing import receive_stamp
+from .pairing import receive_stamps
 from .types import PACKET_MOD, RawSample
 
 LogFn = Callable[[str, str], None]
@@ -134,29 +136,30 @@ class Shimmer3UnitCore:
             return []
         period = self.inquiry.divider / s3.CLOCK_HZ
         n = len(packets)
-        out = []
         cal = self.calibration
         acc = np.asarray(cal.accel_si(np.vstack([p.accel for p in packets])), dtype=float)
         gyr = np.asarray(cal.gyro_si(np.vstack([p.gyro for p in packets])), dtype=float)
         mag = np.asarray(cal.mag_si(np.vstack([p.mag for p in packets])), dtype=float)
-        for k, p in enumerate(packets):
+        numbers, ticks, lost = [], [], []
+        for p in packets:
             wraps = self._clock.wraps
-            ticks, _lost = self._clock.update(p.timestamp)
+            t, lost_k = self._clock.update(p.timestamp)
             self.wraps += self._clock.wraps - wraps
             number = self._clock.sample_count % PACKET_MOD
             self.health.packet(number, None, rx_time, 1)
-            rx_k = rx_time - (n - 1 - k) * period
-            stamp = self._packet_stamp(ticks, rx_k) if self.stamp_source == 'packet' else self._receive_stamp(rx_k)
-            raw = RawSample(self.index, number, None, p.accel, p.mag, p.gyro, am_type=0)
-            out.append(Reading(node_id=self.index, sensor=self.name, frame_id=self.name, stamp=stamp,
-                               packet_number=number, rssi=None, sample_index=0, samples_per_packet=1,
-                               accel=acc[k], mag=mag[k], gyro=gyr[k], packet=None, raw=raw))
-        return out
-
-    def _receive_stamp(self, rx: float) -> float:
-        rx = receive_stamp(rx, self._last_stamp)
-        self._last_stamp = rx
-        return rx
+            numbers.append(number)
+            ticks.append(t)
+            lost.append(lost_k)
+        if self.stamp_source == 'receive':
+            stamps = receive_stamps([1] * n, lost, rx_time, 1.0 / period, self._last_stamp)
+            self._last_stamp = stamps[-1]
+        else:
+            stamps = [self._packet_stamp(t, rx_time - (n - 1 - k) * period) for k, t in enumerate(ticks)]
+        return [Reading(node_id=self.index, sensor=self.name, frame_id=self.name, stamp=stamps[k],
+                        packet_number=numbers[k], rssi=None, sample_index=0, samples_per_packet=1,
+                        accel=acc[k], mag=mag[k], gyro=gyr[k], packet=None,
+                        raw=RawSample(self.index, numbers[k], None, p.accel, p.mag, p.gyro, am_type=0))
+                for k, p in enumerate(packets)]
 
     def _packet_stamp(self, ticks: int, rx: float) -> float:
         if self._anchor is not None:
