@@ -155,6 +155,21 @@ def test_within_five_percent_over_a_window(hz, jitter, lost, seed):
     assert estimate_rate(np.sort(t)) == pytest.approx(hz, rel=0.05)
 
 
+def test_one_burst_rule_with_the_shortest_interval_each_check_knows():
+    """core.rate's burst rule (_burst_steps): a step shorter than the shortest interval the
+    stream can have: a quarter of a window's own mean step (the check that trusts a window at
+    once), 1 / MAX_HZ over the held stamps (their mean holds the stalls)."""
+    ms = np.concatenate([[0.0], np.cumsum([10.0] * 8 + [2.0] + [10.0] * 8)])
+    stamps = (NS0 + np.round(ms * 1e6).astype(np.int64)).tolist()
+    assert core_rate._burst_steps(stamps).tolist() == [False] * 8 + [True] + [False] * 8
+    assert not core_rate._no_burst(stamps)                  # 2 ms < a quarter of 9.5 ms
+    assert core_rate._since_burst(stamps) == stamps         # but no sample interval under 1 ms
+    caught_up = stamps[:9] + [stamps[8] + 1000 * k for k in range(1, 4)] + [stamps[8] + 10_000_000]
+    assert core_rate._since_burst(caught_up) == caught_up[11:]  # after the last 1 us step
+    assert not core_rate._no_burst(caught_up) and core_rate._no_burst(stamps[:9])
+    assert not core_rate._no_burst(stamps[:1])
+
+
 def test_no_rate_without_two_different_stamps():
     assert estimate_rate([]) is None and estimate_rate([5.0]) is None and estimate_rate([5.0] * 9) is None
     assert estimate_rate([0.0, float('nan')]) is None
