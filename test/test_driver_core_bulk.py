@@ -9,6 +9,7 @@ from hypothesis import given, settings, strategies as st
 from wimu_ros.core.calibration import EllipsoidCalibration, FieldFit, shimmer_default
 from wimu_ros.core.driver_core import DriverCore, ReadingArrays
 from wimu_ros.core.framing import PROTO_ACK, encode_frame, frame_am
+from wimu_ros.core.health import SensorHealth
 from wimu_ros.core.layout import PacketDecoder
 from wimu_ros.core.protocols import packet_protocol
 from wimu_ros.core.settings import DriverSettings
@@ -144,3 +145,26 @@ def test_any_split_of_a_stream_into_reads_equals_feed(data):
 def test_feed_reads_refuses_reads_without_times():
     with pytest.raises(ValueError, match='2 reads but 1 receive times'):
         make_core().feed_reads([b'', b''], [1.0])
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.lists(st.tuples(st.sampled_from([1, 1, 1, 2, 5, 0, 40000, 65535]), st.sampled_from([-60, -90, None]),
+                          st.sampled_from([0.05, 0.05, 0.0, 3.0, -0.3])), max_size=40),
+       st.integers(0, 65535), st.integers(0, 3))
+def test_health_packet_batch_equals_packet_by_packet(steps, start, split):
+    """Lost, duplicate, restart and wrapping numbers, unknown RSSI, times that stand or go back."""
+    numbers, rssi, times = [], [], []
+    n, t = start, 10.0
+    for step, level, dt in steps:
+        n, t = (n + step) % 65536, t + dt
+        numbers.append(n)
+        rssi.append(level)
+        times.append(t)
+    one, bulk = (SensorHealth('s', 1, 20.0, window=1.0) for _ in range(2))
+    for number, level, rx in zip(numbers, rssi, times):
+        one.packet(number, level, rx)
+    cut = len(numbers) * split // 3
+    bulk.packet_batch(numbers[:cut], rssi[:cut], times[:cut])
+    bulk.packet_batch(numbers[cut:], rssi[cut:], times[cut:])
+    assert vars(bulk) == vars(one)
+    assert bulk.summary() == one.summary()

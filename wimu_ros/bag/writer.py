@@ -639,11 +639,12 @@ def reading_messages(readings: Sequence[Any] | SampleArrays, log_times: Sequence
         for k, m in zip(ix.tolist(), got):
             mags[k] = m
     out = []
-    for k, sensor in enumerate(s.sensors.tolist()):
-        base = f'/wimu/{sensor}/imu/'
-        if has_mag[k]:
-            out.append((base + 'mag', MAG, times[k], mags[k]))
-        out.append((base + 'data_raw', IMU, times[k], imu[k]))
+    topics = {sensor: (f'/wimu/{sensor}/imu/mag', f'/wimu/{sensor}/imu/data_raw') for sensor in set(s.sensors.tolist())}
+    for sensor, t, with_mag, m, d in zip(s.sensors.tolist(), times, has_mag.tolist(), mags, imu):
+        mag_topic, raw_topic = topics[sensor]
+        if with_mag:
+            out.append((mag_topic, MAG, t, m))
+        out.append((raw_topic, IMU, t, d))
     return out
 
 
@@ -761,22 +762,31 @@ def wimu_packet_messages(stamps: Sequence[int], readings: Any, rows: Sequence[in
                 x = np.asarray(v)
                 col[:, :min(length, x.shape[1])] = x[:, :length]
             columns[name] = col
+        elif v is not None and all(isinstance(x, (bytes, bytearray)) for x in v):
+            seqs.append([len(x) for x in v])   # bytes: stacked per group below (_field_value's values)
+            columns[name] = (v, _NUMPY_OF.get(d[1][0][1][0], np.float64))
         else:
             per = [_field_value(d, None if v is None else v[k]) for k in range(n)]
-            seqs.append(per)
+            seqs.append([len(x) for x in per])
             columns[name] = per
     head = cdr_fast.stamp_fields(np.asarray(stamps, dtype=np.int64))
     groups: dict[tuple, list[int]] = {}
-    for k in range(n):
-        groups.setdefault((frame_ids[k], tuple(len(q[k]) for q in seqs)), []).append(k)
+    for k, key in enumerate(zip(frame_ids, *seqs)):
+        groups.setdefault(key, []).append(k)
     out: list[bytes] = [b''] * n
-    for (frame, counts), idx in groups.items():
+    for (frame, *counts), idx in groups.items():
+        counts = tuple(counts)
         ix = np.asarray(idx)
         part = {f'header.stamp.{k}': v[ix] for k, v in (('sec', head['header.stamp.sec']),
                                                           ('nanosec', head['header.stamp.nanosec']))}
         for name, v in columns.items():
-            part[name] = (np.array([v[k] for k in idx]).reshape(len(idx), -1) if isinstance(v, list)
-                          else v[ix])
+            if isinstance(v, tuple):
+                part[name] = np.frombuffer(b''.join([v[0][k] for k in idx]), np.uint8).reshape(len(idx), -1) \
+                    .astype(v[1])
+            elif isinstance(v, list):
+                part[name] = np.array([v[k] for k in idx]).reshape(len(idx), -1)
+            else:
+                part[name] = v[ix]
         lay = cdr_fast.layout(WIMU_PACKET, (frame,), counts)
         for k, m in zip(idx, cdr_fast.encode_list(lay, len(idx), part)):
             out[k] = m

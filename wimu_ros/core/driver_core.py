@@ -300,25 +300,38 @@ class DriverCore:
             plan.append((r, fr, record))
         fast = _decoded(self.protocol, records, groups)
         nodes = [self.protocol.sensor_id(rec) for rec in records]
-        numbers, rssi = fast.packet_number.tolist(), fast.rssi.tolist()
-        known_rssi = fast.has_rssi.tolist()
-        stamps = fast.stamp
-        reads = fast.read
+        fast.node_id[:] = nodes
+        numbers = fast.packet_number.tolist()
+        rssi = [v if ok else None for v, ok in zip(fast.rssi.tolist(), fast.has_rssi.tolist())]
+        stamps: list[float] = []
+        reads: list[int] = []
         slow: list[ReadingArrays] = []
         last_rx = self._last_rx
-        k = 0
+        counted = 0   # bulk reads before this one are in their sensors' health
+
+        def count(upto: int) -> None:   # health of the bulk reads so far, per sensor at once
+            part = fast.node_id[counted:upto]
+            for node in dict.fromkeys(nodes[counted:upto]):
+                ix = (counted + np.flatnonzero(part == node)).tolist()
+                self.health[node].packet_batch([numbers[i] for i in ix], [rssi[i] for i in ix],
+                                          [rx[reads[i]] for i in ix])
+
         for r, fr, record in plan:
             if record is None:
+                if counted < len(reads):   # the other path may count this read's sensors too
+                    count(len(reads))
+                    counted = len(reads)
                 readings = self._frames(fr, rx[r])
                 if readings:
                     slow.append(ReadingArrays.of(readings, [r] * len(readings)))
                 continue
-            node = nodes[k]
-            self.health[node].packet(numbers[k], rssi[k] if known_rssi[k] else None, rx[r], 1)
-            stamps[k] = last_rx[node] = receive_stamp(rx[r], last_rx.get(node, -np.inf))
-            reads[k] = r
-            k += 1
-        fast.node_id[:] = nodes
+            node = nodes[len(reads)]
+            stamps.append(receive_stamp(rx[r], last_rx.get(node, -np.inf)))
+            last_rx[node] = stamps[-1]
+            reads.append(r)
+        count(len(reads))
+        fast.stamp[:] = stamps
+        fast.read[:] = reads
         fast.sensor = [self.sensors[n] for n in nodes]
         for node in dict.fromkeys(nodes):
             self._calibrate(fast, np.flatnonzero(fast.node_id == node), self._calibration(node))

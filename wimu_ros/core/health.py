@@ -8,9 +8,13 @@ diagnostic_msgs' byte values.
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from .packet_numbers import DUPLICATE, RESTART, packet_step
+from .types import PACKET_MOD
 
 OK, WARN, ERROR, STALE = 0, 1, 2, 3
 LEVEL_NAMES = {OK: 'OK', WARN: 'WARN', ERROR: 'ERROR', STALE: 'STALE'}
@@ -87,6 +91,48 @@ class SensorHealth:
         self._recent.append((rx_time, samples, gap, rssi))
         self._trim(rx_time)
         return gap
+
+    def packet_batch(self, numbers: Sequence[int], rssi: Sequence[int | None], rx_times: Sequence[float],
+                samples: int = 1) -> None:
+        """``packet`` of each in turn (numbers, RSSI, receive times), in bulk: the same counts
+        and recent window after. A step other than the next number goes by ``packet_step``;
+        receive times going back are taken packet by packet."""
+        n = len(numbers)
+        if n == 0:
+            return
+        t = np.asarray(rx_times, dtype=float)
+        if (self.last_rx is not None and t[0] < self.last_rx) or np.any(t[1:] < t[:-1]):
+            for number, level, rx in zip(numbers, rssi, rx_times):
+                self.packet(number, level, rx, samples)
+            return
+        nums = np.asarray(numbers, dtype=np.int64)
+        prev = np.empty(n, dtype=np.int64)
+        prev[1:] = nums[:-1]
+        prev[0] = nums[0] - 1 if self._last_number is None else self._last_number
+        gaps = np.zeros(n, dtype=np.int64)
+        odd = np.flatnonzero((nums - prev) % PACKET_MOD != 1)   # not NEXT: the rule itself decides
+        if self._last_number is None:
+            odd = np.concatenate([[0], odd])
+        for k in odd.tolist():
+            step = packet_step(None if k == 0 and self._last_number is None else int(prev[k]), int(nums[k]))
+            gaps[k] = step.lost
+            self.duplicates += step.kind == DUPLICATE
+            self.restarts += step.kind == RESTART
+        self._last_number = int(nums[-1])
+        self.lost += int(gaps.sum())
+        self.packets += n
+        self.samples += samples * n
+        known = [level for level in rssi if level is not None]
+        if known:
+            self.rssi_last = known[-1]
+            self.rssi_min = min(known) if self.rssi_min is None else min(self.rssi_min, min(known))
+            self._rssi_sum += sum(known)
+            self._rssi_n += len(known)
+        if self.first_rx is None:
+            self.first_rx = rx_times[0]
+        self.last_rx = rx_times[-1]
+        self._recent.extend(zip(rx_times, [samples] * n, gaps.tolist(), rssi))
+        self._trim(rx_times[-1])
 
     def reject(self, reason: str) -> None:
         """Count a packet from this node that could not be decoded."""
