@@ -16,7 +16,6 @@ frames, with optional link faults whose exact counts are reported.
 from __future__ import annotations
 
 import heapq
-import struct
 from dataclasses import dataclass, field
 from typing import Callable, Iterator, Optional, Sequence
 
@@ -587,14 +586,33 @@ class SensorSim:
         return accel, mag, gyr
 
 
+def _payload_dtype(gyro: bool) -> np.dtype:
+    """The default WIMU payload (INTERFACE.md; big-endian): number, RSSI, accel, mag[, gyro]."""
+    return np.dtype([('packet_number', '>u2'), ('rssi', 'i1'), ('accel', '>u2', (3,)), ('mag', '>i2', (3,))]
+                    + ([('gyro', '>u2', (3,))] if gyro else []))
+
+
+def encode_payloads(packet_numbers, rssi, accel, mag, gyro=None) -> bytes:
+    """The default WIMU payloads of n samples, joined (``encode_payload`` of each): numbers
+    (n,) (taken mod PACKET_MOD), RSSI (n,) dBm, counts (n, 3) (gyro None: AM type 0x80's)."""
+    numbers = np.asarray(packet_numbers, dtype=np.int64) % PACKET_MOD
+    rec = np.zeros(len(numbers), dtype=_payload_dtype(gyro is not None))
+    for name, value, lo, hi in (('rssi', rssi, -128, 127), ('accel', accel, 0, 0xFFFF), ('mag', mag, -0x8000, 0x7FFF),
+                                ('gyro', gyro, 0, 0xFFFF)):
+        if value is None:
+            continue
+        v = np.asarray(value).astype(np.int64)   # as int(): towards zero
+        if v.size and (v.min() < lo or v.max() > hi):
+            raise ValueError(f'payload {name}: {v.min()}..{v.max()} does not fit {lo}..{hi}')
+        rec[name] = v
+    rec['packet_number'] = numbers
+    return rec.tobytes()
+
+
 def encode_payload(packet_number: int, rssi: int, accel: Sequence[int], mag: Sequence[int],
                    gyro: Optional[Sequence[int]] = None) -> bytes:
     """The default WIMU payload (big-endian): number, RSSI, accel, mag[, gyro]."""
-    out = struct.pack('>Hb3H3h', packet_number % PACKET_MOD, int(rssi), *(int(v) for v in accel),
-                      *(int(v) for v in mag))
-    if gyro is not None:
-        out += struct.pack('>3H', *(int(v) for v in gyro))
-    return out
+    return encode_payloads([packet_number], [rssi], [accel], [mag], None if gyro is None else [gyro])
 
 
 @dataclass(frozen=True)
@@ -922,15 +940,22 @@ def simulate_session(protocol: str = 'free', duration: Optional[float] = None, r
     wire: list[WireItem] = []
     frng = np.random.default_rng([seed, 0xFA, chunk])
     length = 21 if gyro else 15
-    for i in range(n):
-        ti = float(t[i])
-        for s in sims:
-            r = raw[s.node_id]
-            payload = encode_payload(int(r.packet_number[i]), int(r.rssi[i]), r.accel[i], r.mag[i],
-                                     None if r.gyro is None else r.gyro[i])
-            pkt = AmPacket(BASE_STATION_ADDR, s.node_id, length, framing.DEFAULT_GROUP, am_type, payload)
-            packets.append((ti, s.node_id, pkt))
-            if any(o[0] <= ti < o[1] and (len(o) < 3 or o[2] == s.node_id) for o in faults.outages):
+    streams = []   # per sensor: node id, AM header (dispatch + 7 bytes), payloads, in an outage
+    for s in sims:
+        r = raw[s.node_id]
+        block = encode_payloads(r.packet_number, r.rssi, r.accel, r.mag, r.gyro)
+        head = framing.encode_am(AmPacket(BASE_STATION_ADDR, s.node_id, length, framing.DEFAULT_GROUP, am_type, b''))
+        silent = np.zeros(n, dtype=bool)
+        for o in faults.outages:
+            if len(o) < 3 or o[2] == s.node_id:
+                silent |= (t >= o[0]) & (t < o[1])
+        streams.append((s.node_id, head, [block[k:k + length] for k in range(0, n * length, length)],
+                        silent.tolist()))
+    for i, ti in enumerate(t.tolist()):
+        for nid, head, payloads, silent in streams:
+            pkt = AmPacket(BASE_STATION_ADDR, nid, length, framing.DEFAULT_GROUP, am_type, payloads[i])
+            packets.append((ti, nid, pkt))
+            if silent[i]:
                 counts_by_fault.outage += 1
                 continue
             if faults.drop_prob and frng.random() < faults.drop_prob:
@@ -943,9 +968,9 @@ def simulate_session(protocol: str = 'free', duration: Optional[float] = None, r
                 wire.append(WireItem(ti, 'garbage', None, junk))
             if faults.bad_crc_prob and frng.random() < faults.bad_crc_prob:
                 counts_by_fault.bad_crc += 1
-                wire.append(WireItem(ti, 'bad_crc', s.node_id, _bad_crc_frame(pkt)))
-            else:
-                wire.append(WireItem(ti, 'frame', s.node_id, framing.frame_am(pkt)))
+                wire.append(WireItem(ti, 'bad_crc', nid, _bad_crc_frame(pkt)))
+            else:   # framing.frame_am(pkt), the header encoded once
+                wire.append(WireItem(ti, 'frame', nid, framing.encode_frame(head + payloads[i])))
     return Session(protocol, speed, rate_hz, side, t, traj.joint_truth(t), sims, truth_si, raw,
                    packets, wire, counts_by_fault, am_type, traj, arm)
 
