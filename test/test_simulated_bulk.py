@@ -68,3 +68,22 @@ def test_bulk_bag_equals_per_packet_bag(tmp_path: Path, name: str) -> None:
     assert ('/wimu/raw' in counts) == options['raw']
     with BagReader(tmp_path / 'bulk' / 'x.bag') as reader:   # a real bag, read back
         assert reader.message_count == sum(counts.values()) == sum(1 for _ in reader.raw_messages())
+
+
+def test_payloads_encoded_at_once_are_the_interface_bytes() -> None:
+    """INTERFACE.md's default WIMU payload, big-endian: >H b 3H 3h [3H]."""
+    import struct
+
+    import numpy as np
+
+    from wimu_ros.core.simulate import encode_payload, encode_payloads
+
+    rng = np.random.default_rng(5)
+    n = 50
+    numbers, rssi = rng.integers(0, 70000, n), rng.integers(-127, 128, n)
+    accel, mag, gyro = rng.integers(0, 4096, (n, 3)), rng.integers(-2048, 2048, (n, 3)), rng.integers(0, 4096, (n, 3))
+    want = b''.join(struct.pack('>Hb3H3h3H', numbers[k] % 65536, rssi[k], *accel[k], *mag[k], *gyro[k]) for k in range(n))
+    assert encode_payloads(numbers, rssi, accel, mag, gyro) == want
+    assert encode_payload(70000, -5, [1, 2, 3], [-4, 5, -6]) == struct.pack('>Hb3H3h', 70000 - 65536, -5, 1, 2, 3, -4, 5, -6)
+    with pytest.raises(ValueError, match='payload mag: -40000..5 does not fit'):
+        encode_payload(1, 0, [1, 2, 3], [-40000, 5, 0])
