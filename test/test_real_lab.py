@@ -12,6 +12,7 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
 from wimu_ros.bag.reader import BagReader
+from wimu_ros.bag.writer import stamp_ns as wr_stamp
 from wimu_ros.core import twoseg as sc
 
 TS = get_typestore(Stores.ROS2_JAZZY)
@@ -154,11 +155,17 @@ def test_sensor_clocks_seconds_apart_are_paired_on_the_receive_clock(chain, refe
     write_lab_bag(tmp_path / 'in.bag', chain, offsets=(0.0, 3.0))
     r = process(tmp_path / 'in.bag', tmp_path / 'out.bag')
     warn = [ln for ln in r.stderr.splitlines() if 'warning' in ln]
-    assert warn == [f"wimu process: warning: {PB}/imu/data_raw: header.stamp 2.996 s ahead of the bag's receive "
-                    'times (a clock of its own): paired with the other sensors on the receive clock (stamps '
-                    'moved by -2.996 s; the output keeps the original stamps)'], r.stderr
+    assert warn == [f"wimu process: warning: {PB}/imu/data_raw: header.stamp 2.996 s ahead of the receive "
+                    'times (a clock of its own): paired with the other sensors on the receive clock (its stamps '
+                    'moved by -2.996 s from imu/data on; imu/data_raw keeps its own)'], r.stderr
+    # imu/data on the receive clock, as the joint states; imu/data_raw copied as it came
+    own = np.round(1e9 * (T0 + chain.t + 3.0)).astype(np.int64)
+    shift = int(np.min(np.round(1e9 * (T0 + chain.t + LATENCY)).astype(np.int64) - own))
     s, _ = outputs(tmp_path / 'out.bag', PB)
-    assert np.array_equal(s, np.round(1e9 * (T0 + chain.t + 3.0)).astype(np.int64))
+    assert np.array_equal(s, own + shift) and abs(shift + 2.996e9) < 1e3
+    with BagReader(tmp_path / 'out.bag') as bag:
+        raw = [wr_stamp(m.header) for _, _, _, m in bag.messages([f'{PB}/imu/data_raw'])]
+    assert np.array_equal(raw, own)
     (_, qa), (_, qb) = outputs(tmp_path / 'out.bag', PA), outputs(tmp_path / 'out.bag', PB)
     (_, ra), (_, rb) = outputs(reference, PA), outputs(reference, PB)
     late = chain.t >= 10.0
@@ -194,7 +201,7 @@ def test_clock_aligner_follows_a_drift_and_shares_a_clock():
     by batch, the smallest receive - stamp of that batch as its shift; a second sensor on the
     same clock (offsets within 20 ms) takes the first one's shift every time; a host-stamped
     one (4 ms latency) stays unmoved; a batch of fewer than FOLLOW_SAMPLES leaves the shift."""
-    from wimu_ros.core.clocks import FOLLOW_SAMPLES, ClockAligner
+    from wimu_ros.core.clocks import FOLLOW_SAMPLES, LEARN, LEARN_S, ClockAligner
     ca = ClockAligner()
     rng = np.random.default_rng(0)
     t = np.arange(0.0, 600.0, 0.01)
@@ -203,7 +210,8 @@ def test_clock_aligner_follows_a_drift_and_shares_a_clock():
     host = np.round((T0 + t) * 1e9).astype(np.int64)
     for k, sl in enumerate([slice(a, a + 2000) for a in range(0, len(t), 2000)]):
         got = ca.shift('a', own[sl], recv[sl]), ca.shift('b', own[sl] + 5_000_000, recv[sl]), ca.shift('h', host[sl], recv[sl])
-        first = int(np.min(recv[:200] - own[:200])) if k == 0 else None
+        w = min(LEARN, int(np.sum(own[:LEARN] < own[0] + LEARN_S * 1e9)))  # the first window: 1 s
+        first = int(np.min(recv[:w] - own[:w])) if k == 0 else None
         want = first if k == 0 else int(np.min(recv[sl] - own[sl]))
         assert got == (want, want, 0), k
     last = ca.clocks['a'].shift_ns
@@ -256,7 +264,7 @@ def test_numbers_in_another_unit_get_one_line_each(chain, tmp_path):
     write_lab_bag(tmp_path / 'd.bag', chain, scale=(180.0 / np.pi, 1.0, 1.0))
     r = wimu_process(tmp_path / 'd.bag', tmp_path / 'd.out', *base)
     warn = [ln for ln in r.stderr.splitlines() if 'warning' in ln]
-    assert len(warn) == 2 and all(f'{p}/imu/data_raw: angular_velocity up to ' in w and 'deg/s' in w
+    assert len(warn) == 2 and all(f'{p}/imu/data_raw: angular_velocity norm ' in w and 'deg/s' in w
                                   for p, w in zip((PA, PB), warn)), r.stderr
 
 

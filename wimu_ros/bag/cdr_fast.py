@@ -485,6 +485,17 @@ class ImuIn:
             _D3.pack_into(out, self.off.first['angular_velocity'], *gyro)
         return ImuIn(bytes(out), self.off)
 
+    def with_stamp(self, stamp_ns: int) -> ImuIn:
+        """This message with another header stamp (a clock moved, core.clocks)."""
+        out = bytearray(self.raw[:self.off.size])
+        sec, nsec = divmod(stamp_ns, 1_000_000_000)
+        _STAMP.pack_into(out, 4, sec, nsec)
+        return ImuIn(bytes(out), self.off)
+
+    def accel_provided(self) -> bool:
+        """linear_acceleration_covariance[0] is not -1 (REP 145: the field is measured)."""
+        return _D1.unpack_from(self.raw, self.off.first['linear_acceleration_covariance'])[0] != -1.0
+
     def vector3_stamped(self, v: Sequence[float]) -> bytes:
         """geometry_msgs/Vector3Stamped with this message's header and vector ``v`` (rpy)."""
         off = _vector3_offsets(self.off)

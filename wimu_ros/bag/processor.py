@@ -211,7 +211,7 @@ class SensorTrack:
         """The topic its IMU samples are read from (``reader.imu_input``)."""
         self.clocks = clocks
         """Header stamps on a clock of the sensor's own are moved onto the bag's receive clock
-        for the pairing (core.clocks); the messages written keep their stamps."""
+        for the pairing (core.clocks), and imu/data and rpy are written with the moved stamps."""
         self.pairer = Pairer()
         self.gate = RateGate(self.prefix or '/', opts.rate_hz or None, hold=opts.method == 'fused')
         self.preset = core_orientation.resolve_fused_preset(opts.fused_preset, wimu_sensor)
@@ -225,20 +225,8 @@ class SensorTrack:
         self.use_mag = True
         """False: VQF runs without the magnetometer (6D; magnetometer-free constraint mode)."""
         self.fallbacks = 0
-        self.units_checked = False
-        self.unit_notes: list[str] = []
-        """Lines for numbers of another unit than REP 145's (core.units), from the first samples."""
-
-    def _check_units(self, imus: np.ndarray, mags: np.ndarray) -> None:
-        """core.units on this sensor's first batch (once it has enough samples of a kind)."""
-        gyro = imus['angular_velocity'][imus['angular_velocity_covariance'][:, 0] != -1.0]
-        accel = imus['linear_acceleration'][imus['linear_acceleration_covariance'][:, 0] != -1.0]
-        if max(len(gyro), len(accel)) < units.MIN_SAMPLES:
-            return
-        self.units_checked = True
-        mag_topic = rd.prefix_topic(self.prefix, rd.MAG)
-        self.unit_notes += [n for n in (units.accel_note(self.source, accel), units.gyro_note(self.source, gyro),
-                                        units.mag_note(mag_topic, mags['magnetic_field'])) if n]
+        self.check = units.SampleCheck(self.source, rd.prefix_topic(self.prefix, rd.MAG))
+        """Units and non-finite numbers (core.units), the orientation node's rule."""
 
     def frame(self, frame_id: str) -> int:
         ix = self._frame_ix.get(frame_id)
@@ -295,8 +283,15 @@ class SensorTrack:
         for g in mag_groups:
             mags['stamp'][g.index] = cdr_fast.stamps_of(g.rec)
             mags['magnetic_field'][g.index] = cdr_fast.vec3_of(g.rec, 'magnetic_field')
-        if not self.units_checked:
-            self._check_units(imus, mags)
+        # non-finite samples dropped, units judged (core.units.SampleCheck, as the node)
+        keep_imu = self.check.imu_rows(imus['stamp'], imus['linear_acceleration'], imus['angular_velocity'],
+                                       imus['angular_velocity_covariance'][:, 0] != -1.0,
+                                       imus['linear_acceleration_covariance'][:, 0] != -1.0)
+        keep_mag = self.check.mag_rows(mags['stamp'], mags['magnetic_field'])
+        if not (keep_imu.all() and keep_mag.all()):
+            keep = np.empty(len(kinds), bool)
+            keep[~kinds], keep[kinds] = keep_imu, keep_mag
+            kinds, imus, mags = kinds[keep], imus[keep_imu], mags[keep_mag]
         if self.clocks is not None:  # the pairs' stamps downstream; pairing and dt on the sensor's own
             imus['shift'] = self.clocks.shift(self.source, imus['stamp'], imus['log_time'])
         self._pair(kinds, imus, mags)
@@ -736,7 +731,7 @@ def _process(inp: str | Path, out: Path, tmp: Path, opts: ProcessOptions | None,
         for name, n in sorted(report.fallbacks.items()):
             report.notes.append(f'method fused: {n} of {by_name[name].count} orientations of {name} '
                                 'are ecompass (no usable gyroscope sample)')
-        report.warnings += [n for t in tracks.values() for n in t.unit_notes]
+        report.warnings += [n for t in tracks.values() for n in t.check.notes + t.check.dropped_notes()]
         report.warnings += clocks.notes + clocks.drift_notes()
         report.rates = {t.name: t.gate.rate for t in tracks.values()}
         report.notes += [t.gate.note for t in tracks.values() if t.gate.note and not t.gate.warning]
@@ -801,7 +796,11 @@ def _write_orientations(dst: wr.BagWriter, track: SensorTrack, res: dict[str, An
     for ix in np.unique(imu['frame']):
         sel = imu['frame'] == ix
         rows = imu[sel]
-        header = {'header.stamp.sec': rows['sec'], 'header.stamp.nanosec': rows['nanosec']}
+        if rows['shift'].any():  # on the receive clock, as everything downstream (core.clocks)
+            sec, nsec = np.divmod(rows['stamp'] + rows['shift'], 1_000_000_000)
+            header = {'header.stamp.sec': sec.astype(np.int32), 'header.stamp.nanosec': nsec.astype(np.uint32)}
+        else:
+            header = {'header.stamp.sec': rows['sec'], 'header.stamp.nanosec': rows['nanosec']}
         frame = (track.frames[ix],)
         cov = np.where(valid[sel][:, None], COV_ORIENTATION, COV_NOT_PROVIDED)
         imu_layout = cdr_fast.layout(wr.IMU, frame)

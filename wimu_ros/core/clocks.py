@@ -9,7 +9,8 @@ recording with B's clock 3 s ahead the constraint's relative orientation was 47 
 instead of 1.1, with no word said.
 
 A bag holds a second clock for every message, its receive (log) time, the same for all
-topics. ``ClockAligner`` compares each sensor's header stamps of its first samples with
+topics; live, the orientation node has each message's ``received_timestamp`` (what ``wimu
+record`` writes as the log time), fed one sample at a time through ``ClockFeed``. ``ClockAligner`` compares each sensor's header stamps of its first samples with
 their receive times: the smallest difference (receive - stamp, the offset plus the
 shortest delivery latency) is the sensor clock's offset. A sensor within
 ``TOLERANCE_S`` of the receive clock is left as it is (a host-stamped driver; the
@@ -24,7 +25,8 @@ every log time the moment of writing) are no clock: nothing is moved then.
 A moved sensor's clock may drift (a crystal's 50 ppm is 0.09 s after 30 min): every later
 batch of at least FOLLOW_SAMPLES samples moves its shift to that batch's smallest receive -
 stamp, so the pairing follows it; the shift is applied to the stamps the pairs go downstream
-with (the constraint, the joint merge), never to the pairing of a sensor's own topics or its dt.
+with (imu/data and rpy, the constraint, the joint merge: everything after the orientation is on
+the receive clock), never to the pairing of a sensor's own topics or its dt.
 ``drift_notes`` reports a clock that drifted more than DRIFT_NOTE_S at the end.
 """
 from __future__ import annotations
@@ -41,7 +43,19 @@ SAME_S = 0.02
 """s: sensors whose offsets agree this well share a clock and are moved by the same shift."""
 
 LEARN = 200
-"""Samples of a sensor's first batch its offset is measured on."""
+"""Samples of a sensor's first batch its offset is measured on (at most)..."""
+
+LEARN_S = 1.0
+"""s: ... and only those stamped less than this after its first (a slow sensor's first 200
+samples would keep a live node waiting long), but at least MIN_SAMPLES of them."""
+
+PAUSE_S = 1.0
+"""s (wall time, live): a sensor that sends nothing for this long before its first window is
+complete is decided on what it sent (``ClockFeed.settle``), as wimu process decides at the end
+of a recording."""
+
+FOLLOW_LIVE = 500
+"""Samples of each later batch live (``ClockFeed``): wimu process's batches are its chunks."""
 
 FOLLOW_SAMPLES = 50
 """A later batch of at least this many samples moves a moved sensor's shift to its smallest
@@ -94,17 +108,15 @@ class ClockAligner:
         c = self.clocks.get(name)
         if c is not None:
             if len(stamps):
-                lag = int(np.min(recv - stamps))
-                c.last_offset_s = lag * 1e-9
-                c.last_t = float(stamps[-1]) * 1e-9
-                if (c.shift_ns and c.leader is None and len(stamps) >= FOLLOW_SAMPLES
-                        and abs(lag - c.shift_ns) <= TOLERANCE_S * 1e9):
-                    c.shift_ns = lag  # a drifting clock followed batch by batch
+                self.follow(c, int(np.min(recv - stamps)), len(stamps), int(stamps[-1]))
             return self.clocks[c.leader].shift_ns if c.leader else c.shift_ns
         if len(stamps) < MIN_SAMPLES:
             return 0  # too few to decide: decided on a later, longer batch
         c = self.clocks[name] = SensorClock(name)
         s, r = stamps[:LEARN], recv[:LEARN]
+        early = s < s[0] + int(LEARN_S * 1e9)
+        early[:MIN_SAMPLES] = True
+        s, r = s[early], r[early]
         lag = r - s
         span_s, span_r = float(s.max() - s.min()), float(r.max() - r.min())
         spread = float(np.percentile(lag, 90) - lag.min()) * 1e-9
@@ -123,11 +135,20 @@ class ClockAligner:
         c.shift_ns = shared[0].shift_ns if shared else int(lag.min())
         c.leader = (shared[0].leader or shared[0].name) if shared else None
         side = 'ahead of' if c.offset_s < 0 else 'behind'
-        self.notes.append(f'{name}: header.stamp {abs(c.offset_s):.3f} s {side} the bag\'s receive times (a clock of its '
-                          f'own): paired with the other sensors on the receive clock (stamps moved by '
-                          f'{c.shift_ns * 1e-9:+.3f} s; the output keeps the original stamps)'
+        self.notes.append(f'{name}: header.stamp {abs(c.offset_s):.3f} s {side} the receive times (a clock of its '
+                          f'own): paired with the other sensors on the receive clock (its stamps moved by '
+                          f'{c.shift_ns * 1e-9:+.3f} s from imu/data on; imu/data_raw keeps its own)'
                           + (f', as {shared[0].name} (the same clock)' if shared else ''))
         return c.shift_ns
+
+    @staticmethod
+    def follow(c: SensorClock, lag_ns: int, count: int, last_stamp_ns: int) -> None:
+        """A later batch of ``count`` samples whose smallest receive - stamp is ``lag_ns``."""
+        c.last_offset_s = lag_ns * 1e-9
+        c.last_t = last_stamp_ns * 1e-9
+        if (c.shift_ns and c.leader is None and count >= FOLLOW_SAMPLES
+                and abs(lag_ns - c.shift_ns) <= TOLERANCE_S * 1e9):
+            c.shift_ns = lag_ns  # a drifting clock followed batch by batch
 
     def drift_notes(self) -> list[str]:
         """Lines for sensors whose offset moved by more than DRIFT_NOTE_S over the recording."""
@@ -143,3 +164,74 @@ class ClockAligner:
                                                '; the pairing used the stamps as they are' if not c.shift_ns else
                                                f'; the pairing followed {c.leader}\'s'))
         return out
+
+
+class ClockFeed:
+    """One sensor's clock decision fed one sample at a time (the orientation node, whose
+    receive clock is each message's ``received_timestamp``, what ``wimu record`` writes as
+    its log time): the rule of ``ClockAligner`` on the same samples.
+
+    ``push`` collects the first samples until the window ``ClockAligner.shift`` decides on is
+    complete (LEARN samples, or a sample stamped LEARN_S after the first, with at least
+    MIN_SAMPLES), then decides on them at once (``shift_ns`` None until then: the node holds
+    the sensor's samples meanwhile, as wimu process's first batch gets the shift decided on
+    it; ``settle`` when it pauses first). After that every FOLLOW_LIVE samples are a later
+    batch (``ClockAligner.follow``): causal, the new shift applies from the next sample on.
+    """
+
+    def __init__(self, aligner: ClockAligner, name: str) -> None:
+        self.aligner, self.name = aligner, name
+        self.shift_ns: Optional[int] = None
+        self._stamps: list[int] = []
+        self._recv: list[int] = []
+        self._min = 0
+        self._count = 0
+        self.drift_logged = False
+
+    def push(self, stamp_ns: int, recv_ns: int) -> bool:
+        """One sample's header stamp and receive time; True when this sample decided the clock
+        or moved its shift (``shift_ns``) ."""
+        if self.shift_ns is None:
+            st = self._stamps
+            st.append(stamp_ns)
+            self._recv.append(recv_ns)
+            n = len(st)
+            if n < MIN_SAMPLES or (n < LEARN and stamp_ns < st[0] + int(LEARN_S * 1e9)):
+                return False
+            self.shift_ns = self.aligner.shift(self.name, np.array(st, np.int64), np.array(self._recv, np.int64))
+            self._stamps = self._recv = []
+            return True
+        lag = recv_ns - stamp_ns
+        if self._count == 0 or lag < self._min:
+            self._min = lag
+        self._count += 1
+        if self._count < FOLLOW_LIVE:
+            return False
+        c = self.aligner.clocks.get(self.name)
+        self._count = 0
+        if c is None:  # never measured (its receive times are no clock): nothing to follow
+            return False
+        self.aligner.follow(c, self._min, FOLLOW_LIVE, stamp_ns)
+        shift = self.aligner.clocks[c.leader].shift_ns if c.leader else c.shift_ns
+        moved, self.shift_ns = shift != self.shift_ns, shift
+        return moved
+
+    def settle(self) -> None:
+        """The sensor paused before its window was complete: decided on the samples it sent
+        (at least MIN_SAMPLES); fewer decide nothing (``shift_ns`` stays None: the caller
+        releases them unmoved, and the next samples start a window again, as wimu process's
+        next batch)."""
+        if self.shift_ns is not None or not self._stamps:
+            return
+        if len(self._stamps) >= MIN_SAMPLES:
+            self.shift_ns = self.aligner.shift(self.name, np.array(self._stamps, np.int64),
+                                               np.array(self._recv, np.int64))
+        self._stamps, self._recv = [], []
+
+    @property
+    def clock(self) -> Optional[SensorClock]:
+        return self.aligner.clocks.get(self.name)
+
+    def drift_note(self) -> Optional[str]:
+        """This sensor's drift line (``ClockAligner.drift_notes``), None while within DRIFT_NOTE_S."""
+        return next((n for n in self.aligner.drift_notes() if n.startswith(self.name + ':')), None)

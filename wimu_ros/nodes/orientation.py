@@ -20,6 +20,7 @@ The maths is wimu_ros.core.orientation; this node only pairs and publishes.
 from __future__ import annotations
 
 import threading
+import time
 from concurrent.futures import ThreadPoolExecutor
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -31,11 +32,14 @@ from wimu_ros.bag import cdr_fast
 from wimu_ros.core import calibration as core_calibration
 from wimu_ros.core import constraint as core_constraint
 from wimu_ros.core import orientation as core_orientation
+from wimu_ros.core import units
+from wimu_ros.core.clocks import PAUSE_S, ClockAligner, ClockFeed
 from wimu_ros.core.pairing import Pairer
 from wimu_ros.core.rate import FALLBACK_HZ, RateGate
 from wimu_ros.core.settings import ConstraintSettings, DriverSettings, JointSettings, OrientationSettings
 from wimu_ros.core.types import COV_NOT_PROVIDED, COV_ORIENTATION
-from wimu_ros.nodes.params import ParameterValueError, declare_all, publish_wanted, read_raw, sensor_names
+from wimu_ros.nodes.params import (ParameterValueError, declare_all, publish_wanted, read_raw, sensor_names,
+                                   with_receive_time)
 from wimu_ros.nodes.qos import DIAGNOSTICS_QOS, QOS
 
 COV_ORIENTATION_T = tuple(COV_ORIENTATION.tolist())
@@ -114,19 +118,48 @@ class SensorTrack:
         ``node.downstream``; publishing only for subscribers outside."""
         self.downstream = node.downstream
         self.downstream_rpy = node.downstream_rpy
+        self.check = units.SampleCheck(f'{self.where}/imu/data_raw', f'{self.where}/imu/mag')
+        """Units and non-finite numbers (core.units), the rule of wimu process."""
+        self.clock: ClockFeed | None = None
+        """Another IMU's (``prefixes``): its header stamps against the receive times (core.clocks)."""
+        self.held: list = []
+        """Pairs waiting for the clock's decision (its first LEARN samples or LEARN_S s)."""
+        self.heard = 0.0
+        """time.monotonic() of its latest data_raw while the clock is undecided."""
         if not direct:
-            node.create_subscription(Imu, f'{prefix}/imu/data_raw', self.on_imu, QOS, raw=True)
+            imu_cb = self.on_imu
+            if not wimu_sensor:  # the WIMU driver stamps its sensors on the host's clock itself
+                self.clock = ClockFeed(node.clocks, f'{self.where}/imu/data_raw')
+                imu_cb = with_receive_time(self.on_imu)
+            node.create_subscription(Imu, f'{prefix}/imu/data_raw', imu_cb, QOS, raw=True)
             node.create_subscription(MagneticField, f'{prefix}/imu/mag', self.on_mag, QOS, raw=True)
         self.count = 0
         self.logger = node.get_logger()
         self.fused = cfg['method'] == 'fused'
         self.fallbacks = 0
         self._without_gyro = False
+        self.said_dropped: set[str] = set()
+        self.node_clocks_fresh = node.clock_notes
 
-    def on_imu(self, raw: bytes) -> None:
+    def on_imu(self, raw: bytes, received_ns: int = 0) -> None:
         imu = read_raw(raw, Imu, cdr_fast.ImuIn.of)
         if imu is None:
             return
+        check = self.check
+        if not check.imu(imu.stamp_ns, imu.accel, imu.gyro, check.wants_accel and imu.accel_provided()):
+            self._dropped(imu.stamp_ns)
+            return
+        if check.unsaid:
+            self._said()
+        feed = self.clock
+        if feed is not None:
+            if feed.shift_ns is None:
+                self.heard = time.monotonic()
+            if feed.push(imu.stamp_ns, received_ns):
+                self._clock_moved()
+            if feed.shift_ns is None:  # undecided: the pairs wait (core.clocks.ClockFeed)
+                self.held += self.pairer.add_imu(imu.stamp_ns, imu)
+                return
         for pair in self.pairer.add_imu(imu.stamp_ns, imu):
             self.gated(pair)
 
@@ -134,8 +167,64 @@ class SensorTrack:
         mag = read_raw(raw, MagneticField, cdr_fast.mag_in)
         if mag is None:
             return
-        for pair in self.pairer.add_mag(mag.stamp_ns, mag):
+        check = self.check
+        if not check.mag(mag.stamp_ns, mag.vector):
+            self._dropped(mag.stamp_ns)
+            return
+        if check.unsaid:
+            self._said()
+        pairs = self.pairer.add_mag(mag.stamp_ns, mag)
+        if self.clock is not None and self.clock.shift_ns is None:
+            self.held += pairs
+            return
+        for pair in pairs:
             self.gated(pair)
+
+    def _said(self) -> None:
+        for note in self.check.fresh():  # once per topic and field (core.units)
+            self.log.warning(note)
+
+    def _dropped(self, stamp_ns: int) -> None:
+        """A sample with a non-finite number dropped: said at each field's first."""
+        for f, n in self.check.dropped.items():
+            if n and f not in self.said_dropped:
+                self.said_dropped.add(f)
+                topic = self.check.mag_topic if f == 'magnetic_field' else self.check.imu_topic
+                self.log.warning(units.dropped_first_note(topic, f, self.check.first_dropped[f]))
+
+    def _clock_moved(self) -> None:
+        """The clock decided (its notes said, the held pairs released with its shift) or followed."""
+        feed = self.clock
+        for note in self.node_clocks_fresh():
+            self.log.warning(note)
+        held, self.held = self.held, []
+        for pair in held:
+            self.gated(pair)
+        if not feed.drift_logged:
+            note = feed.drift_note()
+            if note:
+                feed.drift_logged = True
+                self.log.warning(note)
+
+    def settle_clock(self, now: float) -> None:
+        """Undecided after a pause of PAUSE_S: decided on what came (core.clocks.ClockFeed.settle)."""
+        feed = self.clock
+        if feed is not None and feed.shift_ns is None and self.held and now - self.heard >= PAUSE_S:
+            feed.settle()
+            self._clock_moved()
+
+    def clock_state(self) -> tuple[str, list[str], float | None]:
+        """(state, notes, offset s) of this sensor's clock for /diagnostics."""
+        feed = self.clock
+        if feed is None:
+            return 'not checked', [], None
+        if feed.shift_ns is None:
+            return 'deciding', [], None
+        c = feed.clock
+        notes = [n for n in feed.aligner.notes + feed.aligner.drift_notes() if n.startswith(feed.name + ':')]
+        if c is None or c.offset_s is None:
+            return 'no receive clock', notes, None
+        return ('own clock' if feed.shift_ns else 'receive clock'), notes, c.last_offset_s
 
     def gated(self, pair) -> None:
         decided = self.gate.rate is not None
@@ -151,6 +240,10 @@ class SensorTrack:
 
     def process(self, pair, dt: float) -> None:
         imu: cdr_fast.ImuIn = pair.imu
+        stamp = pair.stamp
+        if self.clock is not None and self.clock.shift_ns:  # on the receive clock from here on
+            stamp += self.clock.shift_ns
+            imu = imu.with_stamp(stamp)
         accel = imu.accel
         gyro = imu.gyro
         mag = None if pair.mag is None else pair.mag.vector
@@ -167,7 +260,7 @@ class SensorTrack:
             return
         # a joint constraint: out in stamp order with the other sensors of the chain (core.constraint)
         q6 = res.quat if res.quat6d is None else res.quat6d  # (None: the ecompass fallback, passed on as it is)
-        for rel in self.corrector.push(self.where, pair.stamp * 1e-9, q6.tolist(), res.quat.tolist(),
+        for rel in self.corrector.push(self.where, stamp * 1e-9, q6.tolist(), res.quat.tolist(),
                                        res.mag_delta, mag, not res.fallback, (self, imu, res), (gyro, accel)):
             track, m, r = rel.payload
             r.valid = rel.valid
@@ -217,6 +310,8 @@ class OrientationNode(Node):
         super().__init__('wimu_orientation', **kwargs)
         self.downstream, self.downstream_rpy = downstream, downstream_rpy
         self.lock = threading.Lock()  # lab: samples in the driver's link thread, diagnostics here
+        self.clocks = ClockAligner()  # the sensors' clocks (core.clocks), shared: sensors on one clock
+        self._clock_notes_said = 0
         cfg = declare_all(self, PARAMS)
         prefixes = [p.rstrip('/') for p in cfg['prefixes'] if p]
         wimu_sensors = not prefixes  # the WIMU driver's sensors, else any REP 145 IMU
@@ -250,9 +345,15 @@ class OrientationNode(Node):
             f"{', '.join(t.where + '/imu/data_raw' for t in self.tracks)}"
             + (f"; constraints ({cfg['constraint_mode']}): " + ', '.join(s.describe() for s in specs)
                if specs else ''))
-        if self.corrector is not None:
+        if self.corrector is not None or not wimu_sensors:  # joints' confidence; other IMUs' input checks
             self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', DIAGNOSTICS_QOS)
             self.create_timer(1.0, self.publish_diagnostics)
+
+    def clock_notes(self) -> list[str]:
+        """The clocks' decision lines not said yet (each sensor's once)."""
+        notes = self.clocks.notes[self._clock_notes_said:]
+        self._clock_notes_said = len(self.clocks.notes)
+        return notes
 
     def on_direct(self, prefix: str, imu: bytes, mag: bytes | None) -> None:
         """lab: one sample from the driver stage, of the sensor whose topics start with
@@ -267,11 +368,18 @@ class OrientationNode(Node):
             track.on_imu(imu)
 
     def publish_diagnostics(self) -> None:
-        """One status per joint: confidence of the heading it observes (core.constraint.diagnostics)."""
+        """One status per joint: confidence of the heading it observes (core.constraint.diagnostics);
+        one per sensor's input (core.units.input_status: units, dropped samples, its clock)."""
         arr = DiagnosticArray()
         arr.header.stamp = self.get_clock().now().to_msg()
+        now = time.monotonic()
         with self.lock:
-            found = list(core_constraint.diagnostics(self.corrector))
+            found = list(core_constraint.diagnostics(self.corrector)) if self.corrector is not None else []
+            for t in self.tracks:
+                t.settle_clock(now)
+                state, notes, offset = t.clock_state()
+                found.append(units.input_status(t.where, t.check, state, notes, offset,
+                                                (t.clock.shift_ns or 0) if t.clock is not None else 0))
         for d in found:
             arr.status.append(DiagnosticStatus(level=bytes([d.level]), name=d.name, message=d.message,
                                                hardware_id='wimu_orientation',

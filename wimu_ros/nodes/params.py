@@ -134,6 +134,28 @@ def read_raw(raw: bytes, msg_type: Any, reader: Callable[[bytes], Any]) -> Any:
     return got
 
 
+def with_receive_time(callback: Callable[[bytes, int], None]) -> Callable:
+    """A subscription callback getting each message's receive time: ``callback(raw,
+    received_ns)``, ``received_ns`` the middleware's ``received_timestamp`` (the system clock
+    at reception, what ``wimu record`` writes as a bag's log time; the time now where the
+    middleware gives none).
+
+    rclpy passes MessageInfo to a callback of two parameters, which it tells by the
+    signature; rclpy Jazzy's EventsExecutor then calls it with one argument, the (message,
+    info) tuple, the Python executors with two: this callable takes both.
+    """
+    import inspect
+    import time
+
+    def call(*args):
+        raw, info = args if len(args) == 2 else args[0]
+        callback(raw, info.get('received_timestamp') or time.time_ns())
+
+    two = inspect.Parameter.POSITIONAL_ONLY
+    call.__signature__ = inspect.Signature([inspect.Parameter('msg', two), inspect.Parameter('info', two)])
+    return call
+
+
 def make_executor(events: bool = True):
     """The executor a wimu_ros node spins with: rclpy's EventsExecutor
     (rclpy.experimental) when ``events``, else one SingleThreadedExecutor.
