@@ -15,6 +15,12 @@ Each sensor's sample rate is measured from its stamps (wimu_ros.core.rate); a
 ``rate_hz`` > 0 is checked against it (WARN when more than 5 % off). With the
 ``fused`` method each sensor's first samples wait for that measurement (the
 filter needs its sample time), then go out together.
+Input checks, as ``wimu process`` (README "Other IMUs live"): units and NaN/inf
+samples (core.units.SampleCheck: one WARN per topic and field, such samples dropped);
+a ``prefixes`` sensor stamping on a clock of its own is moved onto the receive clock
+(core.clocks.ClockFeed on each message's received_timestamp; its first second waits
+for the decision; imu/data and rpy carry the moved stamps). With ``prefixes`` or a
+constraint, /diagnostics has a ``wimu input <prefix>`` status per sensor.
 The maths is wimu_ros.core.orientation; this node only pairs and publishes.
 """
 from __future__ import annotations
