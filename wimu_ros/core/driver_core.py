@@ -273,33 +273,36 @@ class DriverCore:
         ends = np.cumsum([len(d) for d in datas]) + base
         frames = self.deframer.feed(b''.join(datas))
         closing = np.fromiter((f.offset + f.size - 1 for f in frames), dtype=np.int64, count=len(frames))
-        by_read: dict[int, list] = {}
-        for frame, r in zip(frames, np.searchsorted(ends, closing, side='right').tolist()):
-            by_read.setdefault(r, []).append(frame)
-        bulk_key = getattr(self.protocol, 'bulk_key', None)
+        where = np.searchsorted(ends, closing, side='right')
+        alone = (np.bincount(where, minlength=len(datas))[where] == 1).tolist()   # the read's only frame
+        protocol, sensors = self.protocol, self.sensors
+        bulk_key = getattr(protocol, 'bulk_key', None)
         bulk = bulk_key is not None and self.stamp_source != 'packet'
-        plan: list[tuple[int, list, Any]] = []   # (read, frames, record or None: per packet)
+        plan: list[tuple[int, list | None]] = []   # (read, its frames for feed's path | None: bulk)
         records: list[Any] = []
+        nodes: list[int] = []
         groups: dict[int, tuple[Any, list[int]]] = {}   # id(key) -> (key, positions in records)
-        for r, fr in by_read.items():
-            record = None
-            if bulk and len(fr) == 1:
-                packet = self.protocol.frame_packet(fr[0])
-                if packet is not None:
-                    try:
-                        record = self.protocol.parse(packet)
-                    except PacketError:
-                        record = None
+        for frame, r, one in zip(frames, where.tolist(), alone):
+            if bulk and one:
+                packet = protocol.frame_packet(frame)
+                try:
+                    record = None if packet is None else protocol.parse(packet)
+                except PacketError:
+                    record = None
                 if record is not None:
-                    key = bulk_key(record) if self.protocol.sensor_id(record) in self.sensors else None
-                    if key is None:
-                        record = None
-                    else:
+                    node = protocol.sensor_id(record)
+                    key = bulk_key(record) if node in sensors else None
+                    if key is not None:
                         groups.setdefault(id(key), (key, []))[1].append(len(records))
                         records.append(record)
-            plan.append((r, fr, record))
-        fast = _decoded(self.protocol, records, groups)
-        nodes = [self.protocol.sensor_id(rec) for rec in records]
+                        nodes.append(node)
+                        plan.append((r, None))
+                        continue
+            if plan and plan[-1][0] == r and plan[-1][1] is not None:
+                plan[-1][1].append(frame)   # a read of several frames
+            else:
+                plan.append((r, [frame]))
+        fast = _decoded(protocol, records, groups)
         fast.node_id[:] = nodes
         numbers = fast.packet_number.tolist()
         rssi = [v if ok else None for v, ok in zip(fast.rssi.tolist(), fast.has_rssi.tolist())]
@@ -316,8 +319,8 @@ class DriverCore:
                 self.health[node].packet_batch([numbers[i] for i in ix], [rssi[i] for i in ix],
                                           [rx[reads[i]] for i in ix])
 
-        for r, fr, record in plan:
-            if record is None:
+        for r, fr in plan:
+            if fr is not None:
                 if counted < len(reads):   # the other path may count this read's sensors too
                     count(len(reads))
                     counted = len(reads)
@@ -326,8 +329,8 @@ class DriverCore:
                     slow.append(ReadingArrays.of(readings, [r] * len(readings)))
                 continue
             node = nodes[len(reads)]
-            stamps.append(receive_stamp(rx[r], last_rx.get(node, -np.inf)))
-            last_rx[node] = stamps[-1]
+            last_rx[node] = stamp = receive_stamp(rx[r], last_rx.get(node, -np.inf))
+            stamps.append(stamp)
             reads.append(r)
         count(len(reads))
         fast.stamp[:] = stamps
