@@ -87,3 +87,32 @@ def test_payloads_encoded_at_once_are_the_interface_bytes() -> None:
     assert encode_payload(70000, -5, [1, 2, 3], [-4, 5, -6]) == struct.pack('>Hb3H3h', 70000 - 65536, -5, 1, 2, 3, -4, 5, -6)
     with pytest.raises(ValueError, match='payload mag: -40000..5 does not fit'):
         encode_payload(1, 0, [1, 2, 3], [-40000, 5, 0])
+
+
+def test_raw_packet_messages_in_bulk_are_rosbags_bytes_of_each() -> None:
+    """wimu_packet_messages (columns of the driver core's arrays) == rosbags' serialisation of
+    wimu_packet_msg of each packet (the live driver's raw recorder), both AM types, no RSSI."""
+    import numpy as np
+
+    from wimu_ros.bag import writer as wr
+    from wimu_ros.bag.typestore import WIMU_PACKET, typestore
+    from wimu_ros.core.driver_core import DriverCore
+    from wimu_ros.core.framing import frame_am
+    from wimu_ros.core.layout import PacketDecoder
+    from wimu_ros.core.settings import DriverSettings
+
+    wimu = PacketDecoder.from_config()
+    reads = [frame_am(wimu.encode(1 + k % 2, 0x80 + k % 2, k, None if k == 3 else -50 - k, [2000 + k, 2048, 1900],
+                                  [5 * k, -7, 300], [1800, 1843 + k, 1850])) for k in range(8)]
+    core = DriverCore(DriverSettings.for_sensors({1: 'upper_arm', 2: 'forearm'}, rate_hz=20.0), wimu)
+    a = core.feed_reads(reads, [5.0 + 0.05 * k for k in range(8)])
+    stamps = [wr.seconds_to_ns(t) for t in a.stamp.tolist()]
+    got = wr.wimu_packet_messages(stamps, a, np.arange(len(a)))
+    core = DriverCore(DriverSettings.for_sensors({1: 'upper_arm', 2: 'forearm'}, rate_hz=20.0), wimu)
+    each = [r for k, data in enumerate(reads) for r in core.feed(data, 5.0 + 0.05 * k)]
+    store = typestore()
+    want = [bytes(store.serialize_cdr(wr.wimu_packet_msg(t, r.frame_id, r.packet, r.raw), WIMU_PACKET))
+            for t, r in zip(stamps, each)]
+    assert got == want and len(set(got)) == 8
+    msg = store.deserialize_cdr(got[3], WIMU_PACKET)
+    assert (msg.node_id, msg.am_type, msg.packet_number, msg.rssi, msg.has_gyro) == (2, 0x81, 3, -128, True)

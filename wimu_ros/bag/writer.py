@@ -654,22 +654,32 @@ _NUMPY_OF = {'bool': np.bool_, 'byte': np.uint8, 'char': np.uint8, 'uint8': np.u
              'float64': np.float64}
 
 
+PACKET_FIELDS = {'node_id': 'src', 'src': 'src', 'dest': 'dest', 'group': 'group', 'length': 'length',
+                 'am_type': 'am_type', 'dispatch': 'dispatch', 'payload': 'payload', 'data': 'payload'}
+"""WimuPacket.msg field names a raw packet may fill -> the AmPacket attribute each holds."""
+RSSI_UNKNOWN = -128
+"""WimuPacket's rssi of a packet without one."""
+
+
+def _count_names(name: str) -> tuple[str, str, str]:
+    """The field names of a sample's counts (``accel``: accel, accel_counts, has_accel)."""
+    return name, f'{name}_counts', f'has_{name}'
+
+
 def _packet_values(stamp: int, frame_id: str, pkt: AmPacket, raw: Any = None,
                    with_header: bool = True) -> dict[str, Any]:
     """Values of a raw packet by the field names WimuPacket.msg may use."""
-    vals: dict[str, Any] = {
-        'header': header(stamp, frame_id) if with_header else None, 'node_id': pkt.src, 'src': pkt.src, 'dest': pkt.dest,
-        'group': pkt.group, 'length': pkt.length, 'am_type': pkt.am_type,
-        'dispatch': pkt.dispatch, 'payload': pkt.payload, 'data': pkt.payload,
-    }
+    vals: dict[str, Any] = {'header': header(stamp, frame_id) if with_header else None,
+                            **{name: getattr(pkt, attr) for name, attr in PACKET_FIELDS.items()}}
     if raw is not None:
         vals.update(packet_number=raw.packet_number,
-                    rssi=-128 if raw.rssi is None else raw.rssi,
+                    rssi=RSSI_UNKNOWN if raw.rssi is None else raw.rssi,
                     samples_per_packet=raw.samples_per_packet)
         for name in ('accel', 'mag', 'gyro'):
             v = getattr(raw, name)
-            vals[name] = vals[f'{name}_counts'] = () if v is None else np.asarray(v, float)
-            vals[f'has_{name}'] = v is not None
+            plain, counts, has = _count_names(name)
+            vals[plain] = vals[counts] = () if v is None else np.asarray(v, float)
+            vals[has] = v is not None
     return vals
 
 
@@ -796,18 +806,14 @@ def wimu_packet_messages(stamps: Sequence[int], readings: Any, rows: Sequence[in
 def _packet_columns(pkts: Sequence[AmPacket], readings: Any, rows: np.ndarray) -> dict[str, Any]:
     """``_packet_values`` of many packets by the same names, as columns (n,) / (n, 3) / lists;
     the counts of each row's sample (zeros where it has none, as ``()`` fills them)."""
-    src = [p.src for p in pkts]
-    payloads = [p.payload for p in pkts]
-    vals: dict[str, Any] = {
-        'node_id': src, 'src': src, 'dest': [p.dest for p in pkts], 'group': [p.group for p in pkts],
-        'length': [p.length for p in pkts], 'am_type': [p.am_type for p in pkts],
-        'dispatch': [p.dispatch for p in pkts], 'payload': payloads, 'data': payloads,
-        'packet_number': readings.packet_number[rows],
-        'rssi': np.where(readings.has_rssi[rows], readings.rssi[rows], -128),
-        'samples_per_packet': readings.samples_per_packet[rows]}
+    vals: dict[str, Any] = {name: [getattr(p, attr) for p in pkts] for name, attr in PACKET_FIELDS.items()}
+    vals.update(packet_number=readings.packet_number[rows],
+                rssi=np.where(readings.has_rssi[rows], readings.rssi[rows], RSSI_UNKNOWN),
+                samples_per_packet=readings.samples_per_packet[rows])
     for name in ('accel', 'mag', 'gyro'):
-        vals[name] = vals[f'{name}_counts'] = getattr(readings, f'raw_{name}')[rows]
-        vals[f'has_{name}'] = getattr(readings, f'has_{name}')[rows]
+        plain, counts, has = _count_names(name)
+        vals[plain] = vals[counts] = getattr(readings, f'raw_{name}')[rows]
+        vals[has] = getattr(readings, f'has_{name}')[rows]
     return vals
 
 
