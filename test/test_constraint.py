@@ -147,14 +147,6 @@ def test_elbow_offsets_of_many_windows_are_each_windows_own():
     assert many[-1].confidence < 1e-9 and many[-4].confidence == 0.0 and many[-3].n == 1
 
 
-def test_rotate_cols_is_rotate_row_by_row():
-    q = Rotation.random(500, random_state=8).as_quat()
-    for v in ((0.0, 1.0, 0.0), (0.6, -0.8, 0.0), (0.2, 0.3, -0.93)):
-        want = [cs.rotate(tuple(r), v) for r in q.tolist()]
-        assert cs._rotate_cols(q, v).tolist() == [list(w) for w in want]
-        assert np.allclose(cs._rotate_cols(q, v), Rotation.from_quat(q).apply(v), atol=1e-12)
-
-
 # -- whole chains ------------------------------------------------------------------------------
 
 @pytest.mark.parametrize('kind', ['hinge', 'elbow'])

@@ -94,3 +94,23 @@ def test_conversions_of_the_edge_cases_are_scipys():
         frames.quat_to_matrix(np.zeros((1, 4)))
     with pytest.raises(ValueError, match='determinant'):
         frames.matrix_to_quat(np.diag([1.0, 1.0, -1.0])[None])
+
+
+def test_quaternion_rows_are_the_scalar_helpers_row_by_row():
+    """frames.rotate_rows / turn_z_rows give rotate / turn_z's numbers row by row, bit for bit
+    (the constraint's bulk form must equal its push loop), and scipy's rotations to 1e-12."""
+    q = Rotation.random(500, random_state=8).as_quat()
+    for v in ((0.0, 1.0, 0.0), (0.6, -0.8, 0.0), (0.2, 0.3, -0.93)):
+        want = [frames.rotate(tuple(r), v) for r in q.tolist()]
+        assert frames.rotate_rows(q, v).tolist() == [list(w) for w in want]
+        assert np.allclose(frames.rotate_rows(q, v), Rotation.from_quat(q).apply(v), atol=1e-12)
+    vs = np.random.default_rng(3).normal(size=(500, 3))
+    assert frames.rotate_rows(q, vs).tolist() == [list(frames.rotate(a, b)) for a, b in zip(q.tolist(), vs.tolist())]
+    angles = np.random.default_rng(4).uniform(-7.0, 7.0, 500)
+    got = frames.turn_z_rows(q, angles)
+    assert got.tolist() == [list(frames.turn_z(a, b)) for a, b in zip(q.tolist(), angles.tolist())]
+    ref = (Rotation.from_rotvec(np.c_[np.zeros(500), np.zeros(500), angles]) * Rotation.from_quat(q)).as_quat()
+    assert np.allclose(got, ref, atol=1e-12)
+    one = frames.turn_z_rows(q, 0.3)  # one angle for every row
+    assert one.tolist() == [list(frames.turn_z(a, 0.3)) for a in q.tolist()]
+    assert frames.turn_z((0.0, 0.0, 0.0, 1.0), np.pi / 2) == pytest.approx((0.0, 0.0, np.sqrt(0.5), np.sqrt(0.5)))

@@ -94,6 +94,7 @@ from typing import Any, Optional, Sequence
 
 import numpy as np
 
+from .frames import rotate, rotate_rows, turn_z, turn_z_rows  # noqa: F401 (the names of this module too)
 from .pairing import MAX_GAP
 from .rate import estimate_rate
 
@@ -288,53 +289,6 @@ def wrap(a: float) -> float:
 
 def _wrap(a):
     return np.mod(np.asarray(a, dtype=float) + np.pi, 2.0 * np.pi) - np.pi
-
-
-def rotate(q: Sequence[float], v: Sequence[float]) -> tuple[float, float, float]:
-    """Rotate v by the unit quaternion q (x, y, z, w)."""
-    x, y, z, w = q
-    vx, vy, vz = v
-    # t = 2 q_vec x v; v' = v + w t + q_vec x t
-    tx = 2.0 * (y * vz - z * vy)
-    ty = 2.0 * (z * vx - x * vz)
-    tz = 2.0 * (x * vy - y * vx)
-    return (vx + w * tx + (y * tz - z * ty), vy + w * ty + (z * tx - x * tz), vz + w * tz + (x * ty - y * tx))
-
-
-def rotate_rows(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """``rotate`` on rows (n, 4) x (3,) or (n, 3)."""
-    q = np.asarray(q, dtype=float)
-    v = np.broadcast_to(np.asarray(v, dtype=float), (len(q), 3))
-    qv, w = q[:, :3], q[:, 3:4]
-    t = 2.0 * np.cross(qv, v)
-    return v + w * t + np.cross(qv, t)
-
-
-def _rotate_cols(q: np.ndarray, v: Sequence[float]) -> np.ndarray:
-    """``rotate`` of each row of q (n, 4) by the one vector v: its operations column-wise
-    (the same numbers as ``rotate`` row by row)."""
-    x, y, z, w = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-    vx, vy, vz = v
-    tx = 2.0 * (y * vz - z * vy)
-    ty = 2.0 * (z * vx - x * vz)
-    tz = 2.0 * (x * vy - y * vx)
-    return np.stack([vx + w * tx + (y * tz - z * ty), vy + w * ty + (z * tx - x * tz),
-                     vz + w * tz + (x * ty - y * tx)], axis=1)
-
-
-def turn_z(q: Sequence[float], angle: float) -> tuple[float, float, float, float]:
-    """Rz(angle) (x) q, quaternions (x, y, z, w)."""
-    s, c = math.sin(0.5 * angle), math.cos(0.5 * angle)
-    x, y, z, w = q
-    return (c * x - s * y, c * y + s * x, c * z + s * w, c * w - s * z)
-
-
-def turn_z_rows(q: np.ndarray, angle) -> np.ndarray:
-    q = np.asarray(q, dtype=float)
-    a = np.broadcast_to(np.asarray(angle, dtype=float), (len(q),))
-    s, c = np.sin(0.5 * a), np.cos(0.5 * a)
-    x, y, z, w = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-    return np.stack([c * x - s * y, c * y + s * x, c * z + s * w, c * w - s * z], axis=1)
 
 
 @dataclass(frozen=True)
@@ -727,9 +681,9 @@ class JointEstimator:
         old = list(self.pairs)
         ts = np.concatenate([np.array([p[0] for p in old], dtype=float), t])
         va = np.concatenate([np.array([p[1] for p in old], dtype=float).reshape(-1, 3),
-                             _rotate_cols(q_a, self.axis_a)])
+                             rotate_rows(q_a, self.axis_a)])
         vb = np.concatenate([np.array([p[2] for p in old], dtype=float).reshape(-1, 3),
-                             _rotate_cols(q_b, self.axis_b)])
+                             rotate_rows(q_b, self.axis_b)])
         # the first pair left in the window after each add (``add`` drops those at or before t - window)
         lo = np.searchsorted(ts, t - window, 'right').tolist()
         due, bounds = [], []
@@ -1212,11 +1166,7 @@ class ChainCorrector:
             while p in self.parent:
                 total = total + self._offsets_at(self.joints[p], snaps[p], ix, t)
                 p = self.parent[p]
-            half = (0.5 * (total + 0.0)).tolist()
-            s = np.fromiter(map(math.sin, half), float, len(half))
-            co = np.fromiter(map(math.cos, half), float, len(half))
-            x, y, z, w = q6[ix, 0], q6[ix, 1], q6[ix, 2], q6[ix, 3]
-            quat[ix] = np.stack([co * x - s * y, co * y + s * x, co * z + s * w, co * w - s * z], axis=1)
+            quat[ix] = turn_z_rows(q6[ix], total + 0.0)
         return rows.blocks(self.prefixes, quat, np.ones(len(rows), bool))
 
     def _offsets_at(self, j: JointEstimator, snaps: list, ix: np.ndarray, t: np.ndarray) -> np.ndarray:

@@ -32,6 +32,9 @@ puts the whole rotation into yaw (see ``angles_from_rotation``).
 """
 from __future__ import annotations
 
+import math
+from typing import Sequence
+
 import numpy as np
 
 G0 = 9.80665
@@ -246,3 +249,48 @@ def wrap_pi(a) -> np.ndarray:
     """Wrap angles to (-pi, pi]."""
     a = np.asarray(a, dtype=float)
     return np.pi - np.mod(np.pi - a, 2.0 * np.pi)
+
+
+# -- unit quaternions (x, y, z, w), scalar and in rows with the same numbers --------------------
+# Written out, not by scipy's Rotation: one quaternion is turned per sample live, where
+# Rotation takes 44 us against 0.7 us (2026-12-15, load 7); 72,000 rows 166 ms against 17-45 ms.
+
+def rotate(q: Sequence[float], v: Sequence[float]) -> tuple[float, float, float]:
+    """Rotate v by the unit quaternion q (x, y, z, w)."""
+    x, y, z, w = q
+    vx, vy, vz = v
+    # t = 2 q_vec x v; v' = v + w t + q_vec x t
+    tx = 2.0 * (y * vz - z * vy)
+    ty = 2.0 * (z * vx - x * vz)
+    tz = 2.0 * (x * vy - y * vx)
+    return (vx + w * tx + (y * tz - z * ty), vy + w * ty + (z * tx - x * tz), vz + w * tz + (x * ty - y * tx))
+
+
+def rotate_rows(q: np.ndarray, v) -> np.ndarray:
+    """``rotate`` on rows: q (n, 4) and v (3,) or (n, 3) -> (n, 3), the same numbers as
+    ``rotate`` row by row (its operations column-wise)."""
+    q = np.asarray(q, dtype=float)
+    v = np.asarray(v, dtype=float)
+    return np.stack(rotate(q.T, v.T), axis=1)
+
+
+def turn_z(q: Sequence[float], angle: float) -> tuple[float, float, float, float]:
+    """Rz(angle) (x) q: the quaternion (x, y, z, w) turned by ``angle`` (rad) about the
+    world's vertical (a heading added)."""
+    return _turned_z(q, math.sin(0.5 * angle), math.cos(0.5 * angle))
+
+
+def turn_z_rows(q: np.ndarray, angle) -> np.ndarray:
+    """``turn_z`` on rows: q (n, 4), one angle or one per row; the same numbers as ``turn_z``
+    row by row (math's sin and cos of each angle)."""
+    q = np.asarray(q, dtype=float)
+    half = (0.5 * np.broadcast_to(np.asarray(angle, dtype=float), (len(q),))).tolist()
+    s = np.fromiter(map(math.sin, half), float, len(half))
+    c = np.fromiter(map(math.cos, half), float, len(half))
+    return np.stack(_turned_z(q.T, s, c), axis=1)
+
+
+def _turned_z(q, s, c) -> tuple:
+    """Rz (x) q for Rz = (0, 0, s, c): the product written once, for numbers or columns."""
+    x, y, z, w = q
+    return (c * x - s * y, c * y + s * x, c * z + s * w, c * w - s * z)
