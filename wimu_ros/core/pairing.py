@@ -205,6 +205,16 @@ gaps of 2-5 s started again 0.3-1.3 deg against 0.4-6.6 bridged (a 3 s gap of th
 to 173 deg for 16 s in tests/test_real_lab.py's chain)."""
 
 GAP_PERIODS = 2.5
+"""Sample periods: a step of up to this many is never a dropout for the fused filter, which
+knows its sample time (``FusedMethod``: a dt over max(MAX_GAP, GAP_PERIODS * sample time));
+without it, each step of a stream slower than 1 / MAX_GAP would start VQF again. So the two
+limits are one rule at 1.67 Hz (GAP_PERIODS / MAX_GAP) and above, and only there:
+``constraint.ChainCorrector`` takes MAX_GAP alone, since it sees stamps and not the sensors'
+rates (its rows carry no sample time); below 1.67 Hz its joints start again at each step
+over MAX_GAP while VQF goes on (at 1 Hz after one lost sample, at 0.5 Hz at every step).
+Other gap limits are other rules: ``shimmer3.PacketStream.MAX_GAP`` (periods a packet may
+skip and still be taken for one), ``evaluate``'s ``max_gap`` (the reference not
+interpolated across)."""
 
 RECEIVE_STEP = 1e-6
 """s between the receive stamps of one sensor's samples that arrive in one read."""
