@@ -325,6 +325,41 @@ def gather(groups: Sequence[Group], n: int, path: str) -> np.ndarray:
     return out
 
 
+def diagnostic_array(stamp: int, statuses: Sequence[Any], hardware_id: str = '') -> bytes:
+    """diagnostic_msgs/DiagnosticArray (stamp in integer ns, frame_id '') of records with
+    level, name, message and values ((key, value), ...), each status with ``hardware_id``, in
+    CDR: what rosbags' ``serialize_cdr`` gives for ``writer.diagnostic_array_msg``
+    (test_diagnostics_cdr), at a few times its speed (``wimu process`` with a constraint writes
+    one a second per joint). Written out by the rules above, not through a ``Layout``: its
+    strings change with every message, and a layout is built per strings."""
+    out = bytearray(CDR_LE)
+    pack = struct.pack
+
+    def text(s: str) -> None:
+        out.extend(b'\x00' * (-len(out) % 4))  # (the 4-byte header keeps the alignment)
+        b = s.encode()
+        out.extend(pack('<I', len(b) + 1))
+        out.extend(b)
+        out.append(0)
+
+    sec, nsec = divmod(int(stamp), 1_000_000_000)  # (writer.split_stamp, stamp_fields)
+    out.extend(pack('<iI', sec, nsec))
+    text('')
+    out.extend(b'\x00' * (-len(out) % 4))
+    out.extend(pack('<I', len(statuses)))
+    for s in statuses:
+        out.extend(pack('<b', int(s.level)))  # (a byte: rosbags packs it signed)
+        text(s.name)
+        text(s.message)
+        text(hardware_id)
+        out.extend(b'\x00' * (-len(out) % 4))
+        out.extend(pack('<I', len(s.values)))
+        for k, v in s.values:
+            text(k)
+            text(v)
+    return bytes(out)
+
+
 # --- the wimu_ros message shapes ---------------------------------------------------------
 
 IMU = 'sensor_msgs/msg/Imu'

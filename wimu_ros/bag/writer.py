@@ -29,6 +29,7 @@ from rosbags.rosbag2.storage_mcap import McapWriter
 from rosbags.rosbag2.storage_sqlite3 import Sqlite3Writer
 from rosbags.rosbag2.writer import WriterError
 
+from wimu_ros.bag.cdr_fast import diagnostic_array as diagnostic_array_cdr  # noqa: F401 (wimu process)
 from wimu_ros.bag.storages import STORAGES
 from wimu_ros.bag.typestore import WIMU_PACKET, has_type, typestore
 from wimu_ros.core.types import COV_NOT_PROVIDED, COV_ZERO, AmPacket, RawSample, stamp_to_ns
@@ -521,38 +522,6 @@ def diagnostic_array_msg(stamp: int, statuses: Sequence[Any], hardware_id: str =
             level=int(s.level), name=s.name, message=s.message, hardware_id=hardware_id,
             values=[t['diagnostic_msgs/msg/KeyValue'](key=k, value=v) for k, v in s.values])
         for s in statuses])
-
-
-def diagnostic_array_cdr(stamp: int, statuses: Sequence[Any], hardware_id: str = '') -> bytes:
-    """``diagnostic_array_msg`` serialised (CDR, little-endian), without building the message
-    objects: what rosbags' ``serialize_cdr`` gives for it (test_diagnostics_cdr), at a few
-    times its speed (``wimu process`` with a constraint writes one a second per joint)."""
-    out = bytearray(b'\x00\x01\x00\x00')
-    pack = struct.pack
-
-    def text(s: str) -> None:
-        out.extend(b'\x00' * (-len(out) % 4))  # (the 4-byte header keeps the alignment)
-        b = s.encode()
-        out.extend(pack('<I', len(b) + 1))
-        out.extend(b)
-        out.append(0)
-
-    sec, nsec = split_stamp(stamp)
-    out.extend(pack('<iI', sec, nsec))
-    text('')
-    out.extend(b'\x00' * (-len(out) % 4))
-    out.extend(pack('<I', len(statuses)))
-    for s in statuses:
-        out.extend(pack('<b', int(s.level)))  # (a byte: rosbags packs it signed)
-        text(s.name)
-        text(s.message)
-        text(hardware_id)
-        out.extend(b'\x00' * (-len(out) % 4))
-        out.extend(pack('<I', len(s.values)))
-        for k, v in s.values:
-            text(k)
-            text(v)
-    return bytes(out)
 
 
 def clock_msg(stamp: int) -> Any:
