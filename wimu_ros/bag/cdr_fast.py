@@ -342,8 +342,7 @@ def diagnostic_array(stamp: int, statuses: Sequence[Any], hardware_id: str = '')
         out.extend(b)
         out.append(0)
 
-    sec, nsec = divmod(int(stamp), 1_000_000_000)  # (writer.split_stamp, stamp_fields)
-    out.extend(pack('<iI', sec, nsec))
+    out.extend(pack('<iI', *split_stamp(stamp)))
     text('')
     out.extend(b'\x00' * (-len(out) % 4))
     out.extend(pack('<I', len(statuses)))
@@ -368,8 +367,14 @@ JOINT_STATE = 'sensor_msgs/msg/JointState'
 VECTOR3_STAMPED = 'geometry_msgs/msg/Vector3Stamped'
 
 
+def split_stamp(stamp_ns: int) -> tuple[int, int]:
+    """(sec, nanosec) of a time in integer nanoseconds."""
+    sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
+    return sec, nsec
+
+
 def stamp_fields(stamps_ns: np.ndarray) -> dict[str, np.ndarray]:
-    """header.stamp.sec / nanosec of integer-ns stamps (as ``writer.split_stamp``)."""
+    """header.stamp.sec / nanosec of integer-ns stamps (``split_stamp`` in bulk)."""
     sec, nsec = np.divmod(np.asarray(stamps_ns, dtype=np.int64), 1_000_000_000)
     return {'header.stamp.sec': sec, 'header.stamp.nanosec': nsec}
 

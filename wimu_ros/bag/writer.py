@@ -30,6 +30,7 @@ from rosbags.rosbag2.storage_sqlite3 import Sqlite3Writer
 from rosbags.rosbag2.writer import WriterError
 
 from wimu_ros.bag.cdr_fast import diagnostic_array as diagnostic_array_cdr  # noqa: F401 (wimu process)
+from wimu_ros.bag.cdr_fast import split_stamp
 from wimu_ros.bag.storages import STORAGES
 from wimu_ros.bag.typestore import WIMU_PACKET, has_type, typestore
 from wimu_ros.core.types import COV_NOT_PROVIDED, COV_ZERO, AmPacket, RawSample, stamp_to_ns
@@ -432,12 +433,6 @@ def _mcap_records(storage: McapWriter, ids: list[int], times: list[int], datas: 
 
 seconds_to_ns = stamp_to_ns
 """A float time in seconds as integer ns, rounded as the driver node stamps headers."""
-
-
-def split_stamp(stamp_ns: int) -> tuple[int, int]:
-    """(sec, nanosec) of a time in integer nanoseconds."""
-    sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
-    return sec, nsec
 
 
 def stamp_ns(header: Any) -> int:
