@@ -171,3 +171,14 @@ def test_receive_stamps_one_rule_for_packets_and_samples():
     # read too soon: each 1 us after the one before, the last at the read
     assert receive_stamps([1, 1, 1], [0, 0, 0], 5.0, 10.0, 4.95) == pytest.approx(
         [4.950001, 4.950002, 5.0], abs=1e-9)
+
+
+@settings(max_examples=500, deadline=None)
+@given(rx=st.floats(-10.0, 10.0), back=st.floats(-2.0, 2.0), lost=st.integers(0, 5),
+       rate=st.sampled_from([10.0, 20.0, 100.0, 1000.0]))
+def test_one_sample_is_stamped_by_receive_stamp(rx, back, lost, rate):
+    """receive_stamps of one sample is receive_stamp's stamp, the shortcut the driver core
+    takes for it (DriverCore._receive_stamps, feed_reads)."""
+    from wimu_ros.core.pairing import receive_stamp, receive_stamps
+    for last in (rx - back, float('-inf')):
+        assert receive_stamps([1], [lost], rx, rate, last) == [receive_stamp(rx, last)]

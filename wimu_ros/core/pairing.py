@@ -241,7 +241,9 @@ def receive_stamps(counts: list[int], lost: list[int], rx_time: float, rate_hz: 
     that room does not fit after ``last`` (the sensor's last stamp), the samples go a period
     apart without it. Each stamp is then kept after the one before (``receive_stamp``; the
     first after ``last``). Stamped 1 us apart instead of a period, the first sample after a
-    stall carried the stall's whole time as its dt and the gyro turned by its rate over it."""
+    stall carried the stall's whole time as its dt and the gyro turned by its rate over it.
+    One sample alone is stamped ``receive_stamp(rx_time, last)``, which the driver's hot paths
+    call for it directly (``DriverCore._receive_stamps``, ``feed_reads``; test_pairing)."""
     starts, end = _sample_starts(counts, lost)
     if end != sum(counts) - 1 and _too_soon(rx_time - end / rate_hz, last):  # no room for the gap
         starts, end = _sample_starts(counts, None)
