@@ -486,6 +486,15 @@ def _offsets_of(msgtype: str, raw: bytes) -> _Offsets | None:
     return off
 
 
+def prepare(msgtype: str, frame_id: str) -> _Offsets | None:
+    """Build and keep the offsets the one-message readers (``ImuIn.of``, ``mag_in``,
+    ``vector3_in``) use for ``msgtype`` messages with this header frame_id, and the type
+    store under them. A live node calls it at start for the frame_ids it expects: the first
+    message then does not wait for them (loading the type store takes about 0.3 s, longer on
+    a busy machine, and its samples would queue up behind it)."""
+    return _offsets_of(msgtype, layout(msgtype, (frame_id,)).template.tobytes())
+
+
 class ImuIn:
     """One sensor_msgs/Imu as CDR bytes (a raw subscription's message), read in place.
 
@@ -549,6 +558,13 @@ class ImuIn:
 @lru_cache(maxsize=64)
 def _vector3_offsets(imu: _Offsets) -> _Offsets:
     return _Offsets(VECTOR3_STAMPED, imu.frame_id)
+
+
+def prepare_imu(frame_id: str, rpy: bool = False) -> None:
+    """``prepare`` the Imu (and, with ``rpy``, its Vector3Stamped copy's) offsets of a frame_id."""
+    off = prepare(IMU, frame_id)
+    if rpy and off is not None:
+        _vector3_offsets(off)
 
 
 class StampedVector:

@@ -42,6 +42,7 @@ from __future__ import annotations
 from typing import Any, Optional, Sequence
 
 import numpy as np
+import numpy.ma  # noqa: F401  (np.median imports it at its first call: here, not at a live node's first rate estimate)
 
 from .limits import RATE_HZ
 from .pairing import DtRule

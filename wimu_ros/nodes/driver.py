@@ -195,7 +195,9 @@ class DriverNode(Node):
         self.create_timer(1.0, self.publish_diagnostics)
         self.raw_writer = RawBagThread(cfg['raw_bag'], self.get_logger()) if cfg['raw_bag'] else None
         self.published = 0
-        self._out: dict[str, cdr_fast.SampleOut] = {}  # per frame_id
+        # per frame_id (a sensor's name), built now: the first samples do not wait for the
+        # type store (cdr_fast.prepare); an unknown sensor's when it comes
+        self._out: dict[str, cdr_fast.SampleOut] = {name: cdr_fast.SampleOut(name) for name in names}
         self.link = source.make_link(self)
         self.core.extra_counts = getattr(self.link, 'counts', dict)  # truncated SerialForwarder packets, ...
         self.link.start()
@@ -243,28 +245,35 @@ class DriverNode(Node):
             self.publish(readings)
 
     def publish(self, readings) -> None:
-        """Readings -> messages, from one link thread at a time (so the two message
-        objects can be reused: every field is set for each reading and publish
-        copies them out; several Shimmer3 threads go through ``on_readings``)."""
-        for r in readings:  # serialised here (bag.cdr_fast), published as bytes: no message objects
-            pub_imu, pub_mag, prefix = self._sensor_pubs(r.sensor)
-            out = self._out.get(r.frame_id)
+        """Readings -> messages, from one link thread at a time (several Shimmer3 threads go
+        through ``on_readings``). All messages of a read are serialised first (bag.cdr_fast:
+        bytes, no message objects), then published back to back in the same order (mag,
+        then imu, per reading): the subscribers get the read as one burst, and the DDS
+        write path runs hot instead of between decode steps."""
+        direct = self.downstream is not None
+        outs = self._out
+        sensor_pubs = self._sensor_pubs
+        send = []   # (publisher, bytes) in publishing order
+        for r in readings:
+            pub_imu, pub_mag, prefix = sensor_pubs(r.sensor)
+            out = outs.get(r.frame_id)
             if out is None:
-                out = self._out[r.frame_id] = cdr_fast.SampleOut(r.frame_id)
+                out = outs[r.frame_id] = cdr_fast.SampleOut(r.frame_id)
             sec, nsec = stamp_sec_nsec(r.stamp)
             mag = None if r.mag is None else out.mag(sec, nsec, r.mag.tolist())
             imu = out.imu(sec, nsec, None if r.gyro is None else r.gyro.tolist(),
                           None if r.accel is None else r.accel.tolist())
-            direct = self.downstream is not None
             if mag is not None and publish_wanted(pub_mag, direct):
-                pub_mag.publish(mag)
+                send.append((pub_mag, mag))
             if publish_wanted(pub_imu, direct):
-                pub_imu.publish(imu)
+                send.append((pub_imu, imu))
             if direct:  # the lab node: the orientation stage takes the bytes here, not over DDS
                 self.downstream(prefix, imu, mag)
             if self.raw_writer is not None and r.sample_index == 0:
                 self.raw_writer.put(r)
-            self.published += 1
+        for pub, data in send:
+            pub.publish(data)
+        self.published += len(readings)
 
     # -------------------------------------------------------------- health
     def publish_diagnostics(self) -> None:

@@ -98,6 +98,9 @@ class JointAnglesNode(Node):
         self.role_of = {self.resolve_topic_name(f'{ns}/{sensor}/imu/data')[:-len('/imu/data')]: role
                         for role, sensor in self.chain.sensors.items()}
         for role, sensor in self.chain.sensors.items():  # raw subscriptions: read in place (bag.cdr_fast)
+            # the reader's offsets for the frame_id the driver gives the sensor (its name), now:
+            # the first samples do not wait for them (cdr_fast.prepare)
+            cdr_fast.prepare(cdr_fast.VECTOR3_STAMPED if self.definition == 'paper' else cdr_fast.IMU, sensor)
             if direct:
                 continue
             if self.definition == 'paper':

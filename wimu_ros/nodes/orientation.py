@@ -139,6 +139,10 @@ class SensorTrack:
                 imu_cb = with_receive_time(self.on_imu)
             node.create_subscription(Imu, f'{prefix}/imu/data_raw', imu_cb, QOS, raw=True)
             node.create_subscription(MagneticField, f'{prefix}/imu/mag', self.on_mag, QOS, raw=True)
+        # the readers' offsets for the frame_id the driver gives this sensor (its name), made
+        # now so that the first sample does not wait for the type store (cdr_fast.prepare)
+        cdr_fast.prepare_imu(self.name, rpy=self.pub_rpy is not None or bool(self.downstream_rpy))
+        cdr_fast.prepare(cdr_fast.MAG, self.name)
         self.count = 0
         self.logger = node.get_logger()
         self.fused = cfg['method'] == 'fused'

@@ -226,6 +226,7 @@ def run_nodes(factories: Sequence[Callable[[], Any]], args=None, events: bool = 
             executor.add_node(nodes[-1])
         for line in unknown_parameters(nodes):
             nodes[0].get_logger().warning(line)
+        freeze_startup_objects()
         spin_until_interrupted(executor)
     except SettingError as exc:  # ParameterValueError, or a setting refused deeper down
         print(f'[FATAL] {exc}', file=sys.stderr, flush=True)
@@ -245,6 +246,20 @@ def run_nodes(factories: Sequence[Callable[[], Any]], args=None, events: bool = 
         if rclpy.ok():
             rclpy.shutdown()
     return 0
+
+
+def freeze_startup_objects() -> None:
+    """Collect once, then move every object alive (modules, rclpy, numpy, scipy, the type store,
+    the nodes: about 43 k) out of the garbage collector's reach (``gc.freeze``), before the
+    first message. Python's full collection otherwise walks them all now and then while
+    samples flow: 27 ms on a quiet 2-core machine, 44-103 ms on a loaded one (measured in
+    the driver, orientation and joint_angles nodes at 8 x 100 Hz), a stall every message in
+    that moment waits for. Later collections see only what was made after; the frozen
+    objects live as long as the node anyway."""
+    import gc
+
+    gc.collect()
+    gc.freeze()
 
 
 def flush_nodes(nodes: Sequence[Any]) -> None:
