@@ -177,3 +177,24 @@ def test_live_readers_and_writers_equal_rosbags(stamp, frame, v, gyro, pad):
     # not plain little-endian CDR (or not this type): None, the node's caller then asks rclpy
     assert cf.ImuIn.of(b'\x00\x00' + raw[2:]) is None and cf.ImuIn.of(raw[:-1]) is None
     assert cf.mag_in(raw) is None
+
+
+@pytest.mark.parametrize('frame', ['upper_arm', 'sensor_7', 'ä'])
+def test_prepare_makes_the_offsets_the_readers_then_use(frame):
+    """A node prepares a frame_id's offsets at start (cdr_fast.prepare): the reader of the first
+    message with that frame_id takes those very offsets and reads it as without them."""
+    off = cf.prepare(cf.IMU, frame)
+    assert off is not None and off.frame_id == frame
+    raw = cf.SampleOut(frame).imu(12, 345, [0.5, -0.25, 2.0], [1.0, 2.0, -9.8])
+    imu = cf.ImuIn.of(raw)
+    assert imu.off is off
+    assert (imu.stamp_ns, imu.accel, imu.gyro) == (12_000_000_345, (1.0, 2.0, -9.8), (0.5, -0.25, 2.0))
+    cf.prepare_imu(frame, rpy=True)
+    assert imu.vector3_stamped((1.0, 2.0, 3.0)) == bytes(typestore().serialize_cdr(
+        wr.vector3_stamped_msg(12_000_000_345, frame, [1.0, 2.0, 3.0]), wr.VECTOR3_STAMPED))
+    mag_off = cf.prepare(cf.MAG, frame)
+    assert mag_off is not None and mag_off is not off
+    m = cf.mag_in(cf.SampleOut(frame).mag(12, 345, [1e-5, 2e-5, -3e-5]))
+    assert (m.stamp_ns, m.vector) == (12_000_000_345, (1e-5, 2e-5, -3e-5))
+    v = cf.prepare(cf.VECTOR3_STAMPED, frame)
+    assert v is not None and v.frame_id == frame
