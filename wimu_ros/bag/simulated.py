@@ -2,7 +2,8 @@
 
 The session's wire bytes go through the driver's own core (``DriverCore``,
 default layout, the Shimmer2r defaults of each sensor's accelerometer range,
-receive stamps = simulated time), so the
+receive stamps = simulated time; a chunk's wire items at once, ``feed_reads``,
+the same readings as ``feed`` of each item, which ``bulk=False`` uses), so the
 sensor topics hold exactly what the driver node publishes for those bytes:
 ``/wimu/<sensor>/imu/mag`` and ``imu/data_raw`` per sample, ``/wimu/raw``
 (WimuPacket) per packet when that type is installed, and
