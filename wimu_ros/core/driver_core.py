@@ -257,8 +257,9 @@ class DriverCore:
         the protocol decodes in bulk (``bulk_key``/``decode_many``: TinyOS, a single-sample
         layout) with ``stamp_source: receive`` is decoded with the others of its layout at
         once and calibrated per sensor at once; its health and stamp go by the same rules,
-        read by read, in order (``SensorHealth.packet``, ``receive_stamp``, as ``_stamped``
-        stamps a read of one one-sample packet). Any other read (several frames, an ack, a
+        in read order (``SensorHealth.packet_batch`` for each sensor's packets of a run of such
+        reads, ``receive_stamp`` read by read, as ``_stamped`` stamps a read of one one-sample
+        packet). Any other read (several frames, an ack, a
         packet that does not parse or decode, an unknown node id, the packet clock) goes
         through ``feed``'s own path at its place. Calibrations other than the Shimmer2r
         defaults convert per reading, as ``feed`` does (a matrix product of one row and of
