@@ -57,6 +57,32 @@ def test_write_many_and_write_block_equal_write_raw(tmp_path, storage):
     assert got == want and counts == {'/arm/joint_states': 300} and span == (STAMPS[0], STAMPS[-1])
     with wr.BagWriter(tmp_path / 'bad', storage) as w, pytest.raises(ValueError, match='bytes for'):
         w.write_block('/arm/joint_states', wr.JOINT_STATE, STAMPS, block[:-1], lay.size)
+    # two topics of the same times from uint8 buffers (encode_buffer, as wimu process writes
+    # imu/data and rpy): each topic's messages in one block, one after the other, the same
+    # messages and ids as write_raw of the first topic's then the second's
+    imu_lay = cf.layout(wr.IMU, ('upper_arm',))
+    values = {**cf.stamp_fields(np.array(STAMPS)), 'linear_acceleration.z': np.arange(len(STAMPS)) * 0.5}
+    imu_block = cf.encode_buffer(imu_lay, len(STAMPS), values)
+    assert isinstance(imu_block, np.ndarray) and imu_block.tobytes() == cf.encode(imu_lay, len(STAMPS), values)
+    joint_block = cf.encode_buffer(lay, len(STAMPS), {**cf.stamp_fields(np.array(STAMPS)),
+                                                      'position': np.c_[np.arange(300.0), -np.arange(300.0)]})
+    with wr.BagWriter(tmp_path / 'two', storage) as w:
+        w.write_blocks(np.array(STAMPS), [('/wimu/upper_arm/imu/data_raw', wr.IMU, imu_block, imu_lay.size),
+                                          ('/arm/joint_states', wr.JOINT_STATE, joint_block, lay.size)])
+    with wr.BagWriter(tmp_path / 'two_raw', storage) as w:
+        for topic in ('/wimu/upper_arm/imu/data_raw', '/arm/joint_states'):
+            for it in msgs:
+                if it[0] == topic:
+                    w.write_raw(*it)
+    assert _content(tmp_path / 'two') == _content(tmp_path / 'two_raw')
+    assert len(_content(tmp_path / 'two')[0]) == 600
+    if storage == 'sqlite3':  # the ids too: the first topic's block, then the second's
+        def rows(path):
+            db = sqlite3.connect(next(path.glob('*.db3')))
+            return db.execute('SELECT id, topic_id, timestamp, data FROM messages ORDER BY id').fetchall()
+        assert rows(tmp_path / 'two') == rows(tmp_path / 'two_raw')
+    with wr.BagWriter(tmp_path / 'bad2', storage) as w, pytest.raises(ValueError, match='bytes for'):
+        w.write_blocks(STAMPS, [('/arm/joint_states', wr.JOINT_STATE, joint_block[:-1], lay.size)])
 
 
 def test_copy_sqlite_copies_inside_sqlite_in_time_order(tmp_path):

@@ -229,11 +229,17 @@ def encode(lay: Layout, n: int, values: Mapping[str, Any]) -> bytes:
     'position', ...) to arrays of n values (or one value for all); numbers not
     given are 0.
     """
+    return encode_buffer(lay, n, values).tobytes()
+
+
+def encode_buffer(lay: Layout, n: int, values: Mapping[str, Any]) -> np.ndarray:
+    """``encode``'s block as the uint8 array it is built in (no copy into bytes: SQLite and
+    ``BagWriter.write_block`` take it as it is)."""
     buf = np.tile(lay.template, n)
     rec = buf.view(lay.dtype)
     for path, v in values.items():
         rec[path] = v
-    return buf.tobytes()
+    return buf
 
 
 def encode_records(lay: Layout, rec: np.ndarray) -> bytes:
@@ -283,7 +289,8 @@ def decode(msgtype: str, raws: Sequence[bytes | memoryview],
     bounds = np.flatnonzero(np.diff(lengths[order])) + 1
     for idx in np.split(order, bounds):
         size = int(lengths[idx[0]])
-        rows = np.frombuffer(b''.join([raws[i] for i in idx]), np.uint8).reshape(len(idx), size)
+        same = len(idx) == n  # one length (the usual case): the messages in their own order
+        rows = np.frombuffer(b''.join(raws if same else [raws[i] for i in idx]), np.uint8).reshape(len(idx), size)
         left = np.arange(len(idx))
         while len(left):
             first = int(left[0])

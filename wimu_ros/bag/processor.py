@@ -637,7 +637,7 @@ def _process(inp: str | Path, out: Path, tmp: Path, opts: ProcessOptions | None,
 
         step_size = max(1, 4 * opts.chunk)  # messages read per bulk step
 
-        with wr.BagWriter(tmp, opts.storage, durable=False) as dst:
+        with wr.BagWriter(tmp, opts.storage, durable=False, scratch=True) as dst:
             def write(outs: dict[str, dict[str, Any]]) -> None:
                 for prefix, res in outs.items():
                     _write_orientations(dst, tracks[prefix], res)
@@ -665,7 +665,7 @@ def _process(inp: str | Path, out: Path, tmp: Path, opts: ProcessOptions | None,
                 stamps, logs, angles = merger.pop(final)
                 if len(stamps):
                     lay = cdr_fast.joint_state_layout(merger.names)
-                    dst.write_block(JOINT_TOPIC, wr.JOINT_STATE, logs, cdr_fast.encode(
+                    dst.write_block(JOINT_TOPIC, wr.JOINT_STATE, logs, cdr_fast.encode_buffer(
                         lay, len(stamps), {**cdr_fast.stamp_fields(stamps), 'position': angles}), lay.size)
 
             def step(chunk: rd.RawChunk) -> None:
@@ -804,15 +804,15 @@ def _write_orientations(dst: wr.BagWriter, track: SensorTrack, res: dict[str, An
         frame = (track.frames[ix],)
         cov = np.where(valid[sel][:, None], COV_ORIENTATION, COV_NOT_PROVIDED)
         imu_layout = cdr_fast.layout(wr.IMU, frame)
-        data = cdr_fast.encode(imu_layout, len(rows), {
+        data = cdr_fast.encode_buffer(imu_layout, len(rows), {
             **header, **cdr_fast.quat('orientation', res['quat'][sel]), 'orientation_covariance': cov,
             **cdr_fast.vec3('angular_velocity', gyro[sel]),
             'angular_velocity_covariance': rows['angular_velocity_covariance'],
             **cdr_fast.vec3('linear_acceleration', accel[sel]),
             'linear_acceleration_covariance': rows['linear_acceleration_covariance']})
         rpy_layout = cdr_fast.layout(wr.VECTOR3_STAMPED, frame)
-        rpy = cdr_fast.encode(rpy_layout, len(rows), {
+        rpy = cdr_fast.encode_buffer(rpy_layout, len(rows), {
             **header, 'vector.x': res['pitch'][sel], 'vector.y': res['yaw'][sel],
             'vector.z': res['roll'][sel]})
-        dst.write_block(data_topic, wr.IMU, rows['log_time'], data, imu_layout.size)
-        dst.write_block(rpy_topic, wr.VECTOR3_STAMPED, rows['log_time'], rpy, rpy_layout.size)
+        dst.write_blocks(rows['log_time'], [(data_topic, wr.IMU, data, imu_layout.size),
+                                            (rpy_topic, wr.VECTOR3_STAMPED, rpy, rpy_layout.size)])

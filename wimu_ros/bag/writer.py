@@ -68,10 +68,13 @@ class BagWriter:
     """
 
     def __init__(self, path: str | Path, storage: str = 'sqlite3',
-                 flush_period: float | None = None, durable: bool = True) -> None:
+                 flush_period: float | None = None, durable: bool = True, scratch: bool = False) -> None:
         """``durable=False`` (outputs that can be made again: ``wimu process``, ``wimu simulate``)
         skips SQLite's fsync calls while writing, which on a busy disk take longer than the
-        writing; ``close`` then syncs the finished files once (``sync_tree``)."""
+        writing; ``close`` then syncs the finished files once (``sync_tree``). ``scratch``
+        (with ``durable=False``: a bag thrown away unless it is finished, as ``wimu process``
+        writes under a temporary name) writes no rollback journal (journal_mode OFF): a failure
+        part way leaves a database only good for deleting."""
         if storage not in STORAGES:
             raise ValueError(f'storage {storage!r}: expected one of {", ".join(STORAGES)}')
         self.path = Path(path)
@@ -92,6 +95,7 @@ class BagWriter:
         self._writer.open()
         self._open = True
         self.durable = durable
+        self.scratch = scratch and not durable
         self._pragmas()
 
     def _pragmas(self) -> None:
@@ -99,6 +103,8 @@ class BagWriter:
             # no fsync: a crash of this process still leaves a consistent database (the
             # rollback journal stays), only a power cut can lose what the OS had not written
             self._writer.storage.conn.execute('PRAGMA synchronous=OFF')
+            if self.scratch:  # no copy of the pages a transaction changes (nor memory for one)
+                self._writer.storage.conn.execute('PRAGMA journal_mode=OFF')
 
     def __enter__(self) -> BagWriter:
         return self
@@ -306,34 +312,48 @@ class BagWriter:
         return True
 
     def write_block(self, topic: str, msgtype: str, stamps_ns: Sequence[int] | np.ndarray,
-                    block: bytes, size: int) -> None:
+                    block: bytes | np.ndarray, size: int) -> None:
         """Write len(stamps_ns) messages of one topic, each ``size`` bytes, from one block
-        (``cdr_fast.encode``'s): SQLite cuts and inserts them in one statement."""
+        (``cdr_fast.encode``'s bytes or ``encode_buffer``'s uint8 array): SQLite cuts and
+        inserts them in one statement."""
+        self.write_blocks(stamps_ns, [(topic, msgtype, block, size)])
+
+    def write_blocks(self, stamps_ns: Sequence[int] | np.ndarray,
+                     blocks: Sequence[tuple[str, str, bytes | np.ndarray, int]]) -> None:
+        """``write_block`` of each (topic, msgtype, block, size) in turn, all with the same
+        times ``stamps_ns`` (e.g. imu/data and rpy of the same samples: their times are
+        written out for SQLite once)."""
         n = len(stamps_ns)
         if n == 0:
             return
-        if len(block) != n * size:
-            raise ValueError(f'topic {topic}: {len(block)} bytes for {n} messages of {size}')
+        for topic, _, block, size in blocks:
+            if len(block) != n * size:
+                raise ValueError(f'topic {topic}: {len(block)} bytes for {n} messages of {size}')
         storage = getattr(self._writer, 'storage', None)
         if not isinstance(storage, Sqlite3Writer) or \
                 getattr(self._writer, 'compression_mode', None) != CompressionMode.NONE:
-            self.write_topic(topic, msgtype, stamps_ns, [block[i:i + size] for i in range(0, n * size, size)])
+            for topic, msgtype, block, size in blocks:
+                block = bytes(block)
+                self.write_topic(topic, msgtype, stamps_ns, [block[i:i + size] for i in range(0, n * size, size)])
             return
-        self.add_topic(topic, msgtype)
         times = np.asarray(stamps_ns, dtype=np.int64)
-        cid = self._conns[topic].id
-        # the stamps as a JSON array: SQLite's json_each walks it, substr cuts the block; the
-        # order by position sorts the (position, stamp) pairs only, before the cutting (an
-        # ORDER BY on the outer query sorted the rows with their bytes: a third of the time)
-        storage.cursor.execute(
-            'INSERT INTO messages (topic_id, timestamp, data) SELECT ?, t, substr(?, k * ? + 1, ?) '
-            'FROM (SELECT key AS k, value AS t FROM json_each(?) ORDER BY key)',
-            (cid, block, size, size, str(times.tolist())))
+        stamps = str(times.tolist())
+        first, last = int(times.min()), int(times.max())
         writer = self._writer
-        writer.counts[cid] += n
-        writer.min_timestamp = min(writer.min_timestamp, int(times.min()))
-        writer.max_timestamp = max(writer.max_timestamp, int(times.max()))
-        self.counts[topic] += n
+        for topic, msgtype, block, size in blocks:
+            self.add_topic(topic, msgtype)
+            cid = self._conns[topic].id
+            # the stamps as a JSON array: SQLite's json_each walks it, substr cuts the block; the
+            # order by position sorts the (position, stamp) pairs only, before the cutting (an
+            # ORDER BY on the outer query sorted the rows with their bytes: a third of the time)
+            storage.cursor.execute(
+                'INSERT INTO messages (topic_id, timestamp, data) SELECT ?, t, substr(?, k * ? + 1, ?) '
+                'FROM (SELECT key AS k, value AS t FROM json_each(?) ORDER BY key)',
+                (cid, block, size, size, stamps))
+            writer.counts[cid] += n
+            writer.min_timestamp = min(writer.min_timestamp, first)
+            writer.max_timestamp = max(writer.max_timestamp, last)
+            self.counts[topic] += n
         self._wrote()
 
     def write_topic(self, topic: str, msgtype: str, stamps_ns: Sequence[int] | np.ndarray,
