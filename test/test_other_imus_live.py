@@ -25,6 +25,13 @@ REPO = Path(__file__).resolve().parent.parent
 PA, PB = '/lab/a', '/lab/b'
 BOOT = 1234.5
 """s: B's header stamps are seconds since its power-on, from this at the first sample."""
+RATE = 25.0
+"""Hz of the live test's IMUs: a period (40 ms) long against what a loaded machine makes of a
+clock decision live (the node's and the recorder's smallest delivery of the first second
+differed by 9 ms once beside a CPU hog at load 11; at 100 Hz, with 4 ms pairs, that paired
+B with A's next sample live and not offline)."""
+SKEW = 0.015
+"""s: the joint merge's max_skew, B's sample is paired with A's of the same instant."""
 
 
 # ---- the rules, one sample at a time and in bulk -------------------------------------------
@@ -128,11 +135,27 @@ def test_clock_feed_decides_on_the_samples_wimu_process_does():
     assert not any(few.push(int(own[j]), int(recv[j])) for j in range(m - 1, 2 * m - 2))  # a window again
 
 
+def test_a_stalled_receiver_is_still_a_receive_clock():
+    """The first window's last 40 samples received 0.4 s late at once (a node stalled beside a
+    CPU hog): still the receive clock, the sensor moved by its smallest offset (the spans'
+    ratio said 'no receive clock' here and left it 3 s off); receive times that do not
+    advance (every log time the moment a converted bag was written) are still none."""
+    t = np.arange(0.0, 2.0, 0.01)
+    own = np.round((BOOT + t) * 1e9).astype(np.int64)
+    recv = np.round((1.7e9 + t + 0.001) * 1e9).astype(np.int64)
+    recv[60:100] = recv[100]
+    recv[60:100] += 400_000_000
+    ca = clocks.ClockAligner()
+    assert ca.shift('s', own, recv) == int(np.min(recv[:100] - own[:100])) and 'a clock of its own' in ca.notes[0]
+    flat = clocks.ClockAligner()
+    assert flat.shift('f', own, np.full(len(t), int(1.7e18))) == 0 and 'no receive clock' in flat.notes[0]
+
+
 # ---- the nodes over DDS --------------------------------------------------------------------
 
 PUBLISHER = r'''
 """Two REP 145 IMUs' drivers, as another lab's: A stamps on the host clock, B on its own
-(seconds since power-on); mag then data_raw per sample, B first, at 100 Hz in real time."""
+(seconds since power-on); mag then data_raw per sample, B first, in real time."""
 import sys, time
 import numpy as np
 import rclpy
@@ -141,6 +164,7 @@ from wimu_ros.nodes.qos import QOS, wait_for_acks
 
 d = np.load(sys.argv[1])
 boot = float(sys.argv[2])
+period = int(round(1e9 / float(sys.argv[3])))
 rclpy.init()
 node = rclpy.create_node('other_lab_driver')
 pubs = {p: (node.create_publisher(Imu, f'{p}/imu/data_raw', QOS), node.create_publisher(MagneticField, f'{p}/imu/mag', QOS))
@@ -152,7 +176,7 @@ while any(i.get_subscription_count() < 2 or m.get_subscription_count() < 2 for i
 time.sleep(1.0)
 start = time.time_ns() + 200_000_000
 for k in range(len(d['t'])):
-    at = start + k * 10_000_000
+    at = start + k * period
     wait = (at - time.time_ns()) * 1e-9
     if wait > 0:
         time.sleep(wait)
@@ -220,17 +244,17 @@ def test_other_lab_imus_live_equal_wimu_process(tmp_path, ros_env):
     ``prefixes``) and the joint_angles node, each in its own process, recorded together with
     the inputs by ``wimu record`` (whose log times are the receive times, as the node's clock
     rule takes them). Then `wimu process` of that recording: the same warnings (units word
-    for word; the clock's offset to 1 ms: two processes' receive times), every orientation and
-    joint state the same (1e-9 rad, in order; B's stamps moved onto the receive clock by the
-    node's and the offline shift, a few microseconds apart; pairs within 4 ms: B's messages
-    arrive a delivery after its sample), nothing NaN, and /diagnostics
-    saying each sensor's input state with its counts."""
-    ch = sc.make_chain('hinge', duration=12.0, seed=4, axis_a=(0.2, 0.9, 0.3), axis_b=(-0.4, 0.8, 0.1))
+    for word; the clock's offset within SKEW), every orientation and joint state the same
+    (1e-9 rad, in order; B's stamps moved onto the receive clock by the node's and by the
+    offline shift, microseconds to milliseconds apart: two processes' receive times; the joint
+    merge pairs within SKEW), nothing NaN, and /diagnostics saying each sensor's input state
+    with its counts."""
+    ch = sc.make_chain('hinge', duration=20.0, rate_hz=RATE, seed=4, axis_a=(0.2, 0.9, 0.3), axis_b=(-0.4, 0.8, 0.1))
     n = len(ch.t)
     gyr_a, acc_b, mag_a = ch.gyr_a.copy(), ch.acc_b.copy(), ch.mag_a.copy()
-    gyr_a[[300, 301, 950]] = [[np.nan, 0.0, 0.0], [0.0, np.inf, 0.0], [0.0, 0.0, np.nan]]
-    acc_b[[420, 1100]] = [[np.nan, np.nan, np.nan], [0.0, -np.inf, 9.8]]
-    mag_a[[500, 501, 502]] = np.nan
+    gyr_a[[100, 101, 330]] = [[np.nan, 0.0, 0.0], [0.0, np.inf, 0.0], [0.0, 0.0, np.nan]]
+    acc_b[[150, 420]] = [[np.nan, np.nan, np.nan], [0.0, -np.inf, 9.8]]
+    mag_a[[200, 201, 202]] = np.nan
     data = tmp_path / 'chain.npz'
     np.savez(data, t=ch.t, gyr_a=gyr_a, gyr_b=ch.gyr_b, acc_a=ch.acc_a, acc_b=acc_b, mag_a=mag_a,
              mag_b=ch.mag_b * 1e6)
@@ -238,16 +262,16 @@ def test_other_lab_imus_live_equal_wimu_process(tmp_path, ros_env):
     script.write_text(PUBLISHER)
     rec_path = tmp_path / 'live.bag'
     orient = ['-m', 'wimu_ros.nodes.orientation', '--ros-args', '-p', f'prefixes:=["{PA}","{PB}"]',
-              '-p', 'method:=fused', '-p', 'rate_hz:=100.0']
+              '-p', 'method:=fused', '-p', f'rate_hz:={RATE}']
     joints = ['-m', 'wimu_ros.nodes.joint_angles', '--ros-args', '-p', 'namespace:=/lab', '-p', 'shoulder_sensor:=a',
-              '-p', 'elbow_sensor:=b', '-p', 'method:=fused', '-p', 'max_skew:=0.004']
+              '-p', 'elbow_sensor:=b', '-p', 'method:=fused', '-p', f'max_skew:={SKEW}']
     nodes = [_start(orient, ros_env), _start(joints, ros_env)]
     rec = _start(['-m', 'wimu_ros.cli', 'record', str(rec_path), '--topics', '/lab/*', '/arm/joint_states',
                   '/diagnostics'], ros_env)
     try:
         wait_recording(rec, {f'{p}/imu/{t}' for p in (PA, PB) for t in ('data_raw', 'mag', 'data')}
                        | {'/arm/joint_states'})
-        pub = subprocess.run([sys.executable, str(script), str(data), str(BOOT)], env=ros_env, cwd=str(REPO),
+        pub = subprocess.run([sys.executable, str(script), str(data), str(BOOT), str(RATE)], env=ros_env, cwd=str(REPO),
                              capture_output=True, text=True, timeout=300)
         assert pub.returncode == 0 and f'published {n} late []' in pub.stdout, pub.stderr
         least = n - 10
@@ -259,10 +283,11 @@ def test_other_lab_imus_live_equal_wimu_process(tmp_path, ros_env):
     finally:
         (_, o_err), (_, j_err) = _stop(nodes)
         _stop([rec])
+        (tmp_path / 'orientation.log').write_text(o_err)
     offline = tmp_path / 'offline.bag'
     r = subprocess.run([sys.executable, '-m', 'wimu_ros.cli', 'process', str(rec_path), str(offline),
-                        '--method', 'fused', '--rate', '100', '--prefix', PA, '--prefix', PB,
-                        '--shoulder-sensor', 'a', '--elbow-sensor', 'b', '--max-skew', '0.004'],
+                        '--method', 'fused', '--rate', str(RATE), '--prefix', PA, '--prefix', PB,
+                        '--shoulder-sensor', 'a', '--elbow-sensor', 'b', '--max-skew', str(SKEW)],
                        capture_output=True, text=True, timeout=600, cwd=str(REPO))
     assert r.returncode == 0, r.stderr
     off_warn = [ln.split('warning: ', 1)[1] for ln in r.stderr.splitlines() if 'warning: ' in ln]
@@ -270,13 +295,13 @@ def test_other_lab_imus_live_equal_wimu_process(tmp_path, ros_env):
     # units: word for word
     mag_note = [w for w in off_warn if w.startswith(f'{PB}/imu/mag: magnetic_field norm')]
     assert len(mag_note) == 1 and 'it looks like microtesla' in mag_note[0] and mag_note[0] in live_warn, o_err
-    # the clock: B moved, A not; the offsets the same to the ms
+    # the clock: B moved, A not; the offsets the same but for the two processes' receive times
     clock = re.compile(r'(/lab/\w)/imu/data_raw: header\.stamp ([\d.]+) s behind the receive times \(a clock of its '
                        r'own\): paired with the other sensors on the receive clock \(its stamps moved by \+([\d.]+) s')
     lc = [clock.match(w) for w in live_warn if clock.match(w)]
     oc = [clock.match(w) for w in off_warn if clock.match(w)]
     assert [m.group(1) for m in lc] == [m.group(1) for m in oc] == [PB], (o_err, r.stderr)
-    assert abs(float(lc[0].group(2)) - float(oc[0].group(2))) <= 0.003
+    assert abs(float(lc[0].group(2)) - float(oc[0].group(2))) <= SKEW
     # NaN / inf: live says each field's first, offline each field's count; the same fields
     live_nf = sorted((w.split(':')[0], w.split(': ')[1].split(' not finite')[0]) for w in live_warn
                      if 'not finite (NaN or inf)' in w)
@@ -297,13 +322,14 @@ def test_other_lab_imus_live_equal_wimu_process(tmp_path, ros_env):
         np.testing.assert_allclose(ql, qo, rtol=0, atol=1e-9)
         assert np.all(np.isfinite(ql)) and np.array_equal(cl, co)
         if p == PB:   # on the receive clock, live and offline a few microseconds apart
-            assert abs(int(sl[0]) - time.time_ns()) < 600e9 and np.all(np.abs(sl - so) < 3_000_000)
-            assert len(set((sl - np.setdiff1d(raw_b, [raw_b[420], raw_b[1100]])).tolist())) <= 1 + n // 500
+            assert abs(int(sl[0]) - time.time_ns()) < 600e9 and np.all(np.abs(sl - so) < SKEW * 1e9)
+            kept = np.setdiff1d(raw_b, [raw_b[150], raw_b[420]])
+            assert len(set((so - kept).tolist())) == 1 and len(set((sl - kept).tolist())) == 1  # no follow in 20 s
         else:
             assert np.array_equal(sl, so)
     jl_t, jl = _joints(rec_path)
     jo_t, jo = _joints(offline)
-    assert len(jl) == len(jo) >= n - 10 and np.all(np.abs(jl_t - jo_t) < 3_000_000)
+    assert len(jl) == len(jo) >= n - 10 and np.all(np.abs(jl_t - jo_t) < SKEW * 1e9)
     np.testing.assert_allclose(jl, jo, rtol=0, atol=1e-9)
     assert np.all(np.isfinite(jl))
     # /diagnostics: each sensor's input, WARN with what is wrong, the counts
@@ -319,7 +345,7 @@ def test_other_lab_imus_live_equal_wimu_process(tmp_path, ros_env):
     assert a[2]['dropped_angular_velocity'] == '3' and a[2]['dropped_magnetic_field'] == '3'
     assert b[2]['clock'] == 'own clock' and b[2]['dropped_linear_acceleration'] == '2' and b[2]['unit_notes'] == '1'
     shift = float(b[2]['stamp_shift_s'])
-    assert abs(shift - (time.time() - BOOT)) < 600 and abs(shift - float(oc[0].group(3))) < 0.003
+    assert abs(shift - (time.time() - BOOT)) < 600 and abs(shift - float(oc[0].group(3))) < SKEW
     assert 'microtesla' in b[1] and 'a clock of its own' in b[1] and 'not finite' in b[1]
     assert math.isfinite(float(a[2]['clock_offset_s']))
     assert '[WARN]' not in j_err and 'Traceback' not in o_err + j_err, (o_err, j_err)

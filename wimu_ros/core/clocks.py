@@ -49,10 +49,11 @@ LEARN_S = 1.0
 """s: ... and only those stamped less than this after its first (a slow sensor's first 200
 samples would keep a live node waiting long), but at least MIN_SAMPLES of them."""
 
-PAUSE_S = 1.0
+PAUSE_S = 3.0
 """s (wall time, live): a sensor that sends nothing for this long before its first window is
 complete is decided on what it sent (``ClockFeed.settle``), as wimu process decides at the end
-of a recording."""
+of a recording. Long against a stalled executor: samples queued behind a stall look like a
+pause to the timer."""
 
 FOLLOW_LIVE = 500
 """Samples of each later batch live (``ClockFeed``): wimu process's batches are its chunks."""
@@ -65,8 +66,13 @@ MIN_SAMPLES = 10
 """Fewer first samples than this decide nothing (no shift)."""
 
 RATE_TOLERANCE = 0.1
-"""Receive times whose span over the first samples differs from the stamps' by more than this
-(relative), or whose spread (receive - stamp) exceeds ``MAX_SPREAD_S``, are no receive clock."""
+"""Receive times that do not advance with the stamps over the first samples are no receive
+clock: the smallest receive - stamp of their second half differs from the first half's by more
+than this times the stamps' span (a bag converted from a file: every log time the moment of
+writing, -0.5 of the span), or their spread (receive - stamp) exceeds ``MAX_SPREAD_S``. The
+smallest of each half, not the first and last receive time: a live node stalled for a moment
+receives some samples late, never all of a half (a span ratio failed on such a stall beside a
+CPU hog, load 14)."""
 
 MAX_SPREAD_S = 1.0
 
@@ -118,9 +124,11 @@ class ClockAligner:
         early[:MIN_SAMPLES] = True
         s, r = s[early], r[early]
         lag = r - s
-        span_s, span_r = float(s.max() - s.min()), float(r.max() - r.min())
+        span_s = float(s.max() - s.min())
+        half = len(lag) // 2
+        step = float(lag[half:].min() - lag[:half].min())
         spread = float(np.percentile(lag, 90) - lag.min()) * 1e-9
-        if span_s <= 0 or abs(span_r / span_s - 1.0) > RATE_TOLERANCE or spread > MAX_SPREAD_S:
+        if span_s <= 0 or abs(step) > RATE_TOLERANCE * span_s or spread > MAX_SPREAD_S:
             offset = float(lag.min()) * 1e-9
             if abs(offset) > TOLERANCE_S:
                 self.notes.append(f'{name}: header stamps {offset:+.3f} s off the receive times, which do not '
