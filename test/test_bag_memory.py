@@ -42,33 +42,67 @@ def traced_peak(fn: Callable[[], object]) -> int:
         tracemalloc.stop()
 
 
-@pytest.fixture(scope='module')
-def bags(tmp_path_factory) -> dict[float, Path]:
-    folder = tmp_path_factory.mktemp('memory')
-    out = {}
-    for seconds in (SHORT_S, LONG_S):
-        out[seconds] = folder / f'free_{seconds:g}s'
-        write_session(out[seconds], simulate_session('free', seconds, RATE, 2, seed=4))
-    return out
-
-
-@pytest.mark.parametrize('storage', ['sqlite3', 'mcap'])
-def test_process_heap_peak_is_flat_in_the_bag_length(bags, tmp_path, storage):
-    opts = ProcessOptions(chunk=100, storage=storage)
+def short_and_long(bags: dict[float, Path], tmp_path: Path, opts: ProcessOptions) -> tuple[int, int, dict]:
+    """Heap peaks of ``process`` on the short and the long bag (after a warm-up run: first-use
+    caches such as the type store and scipy's modules), and the two reports."""
     quiet = Progress(1, io.StringIO())
-    process(bags[SHORT_S], tmp_path / 'warm', opts, quiet)  # first-use caches (type store)
-    reports = {}
+    process(bags[SHORT_S], tmp_path / 'warm', opts, quiet)
+    reports: dict = {}
 
     def run(seconds: float) -> int:
         return traced_peak(lambda: reports.__setitem__(
             seconds, process(bags[seconds], tmp_path / f'out_{seconds:g}', opts, quiet)))
 
-    short, long = run(SHORT_S), run(LONG_S)
+    return run(SHORT_S), run(LONG_S), reports
+
+
+def short_and_long_bags(folder: Path, gyro: bool) -> dict[float, Path]:
+    """The short and the long 2-sensor session bag (with or without gyroscope)."""
+    out = {}
+    for seconds in (SHORT_S, LONG_S):
+        out[seconds] = folder / f'free_{seconds:g}s'
+        write_session(out[seconds], simulate_session('free', seconds, RATE, 2, gyro=gyro, seed=4))
+    return out
+
+
+@pytest.fixture(scope='module')
+def bags(tmp_path_factory) -> dict[float, Path]:
+    return short_and_long_bags(tmp_path_factory.mktemp('memory'), gyro=False)
+
+
+@pytest.mark.parametrize('storage', ['sqlite3', 'mcap'])
+def test_process_heap_peak_is_flat_in_the_bag_length(bags, tmp_path, storage):
+    short, long, reports = short_and_long(bags, tmp_path, ProcessOptions(chunk=100, storage=storage))
     samples = int(LONG_S * RATE)
     assert reports[LONG_S].pairs == {'upper_arm': samples, 'forearm': samples}
     assert reports[LONG_S].counts['/arm/joint_states'] == samples
     assert reports[LONG_S].read == 4 * reports[SHORT_S].read
     assert abs(long - short) < MARGIN, (short, long)
+
+
+@pytest.fixture(scope='module')
+def gyro_bags(tmp_path_factory) -> dict[float, Path]:
+    return short_and_long_bags(tmp_path_factory.mktemp('memory_gyro'), gyro=True)
+
+
+@pytest.mark.parametrize('extra', [
+    {'method': 'fused'},
+    # the elbow with its axes estimated from the data (no axes given): the axis estimate's
+    # samples, the window estimates, the constraint's queues and diagnostics
+    {'method': 'fused', 'constraints': ['/wimu/upper_arm:/wimu/forearm:elbow']},
+    {'method': 'fused', 'constraints': ['/wimu/upper_arm:/wimu/forearm:elbow:0,1,0:1,0,0']}],
+    ids=['fused', 'elbow_estimated_axes', 'elbow_given_axes'])
+def test_process_heap_peak_is_flat_fused_and_constraint(gyro_bags, tmp_path, extra):
+    """As the default run's: the heap peak of a 4x longer bag within MARGIN of the short one's."""
+    short, long, reports = short_and_long(gyro_bags, tmp_path, ProcessOptions(chunk=100, **extra))
+    samples = int(LONG_S * RATE)
+    assert reports[LONG_S].pairs == {'upper_arm': samples, 'forearm': samples}
+    assert reports[LONG_S].counts['/arm/joint_states'] == samples
+    if extra.get('constraints', [''])[0].endswith(':1,0,0'):  # the joint's /diagnostics, all along
+        assert reports[LONG_S].counts['/diagnostics'] > reports[SHORT_S].counts['/diagnostics'] > 0
+    # and within 15 % of it (peaks of 0.4-1.2 MiB at chunk=100, the long ones 0-8 % above the
+    # short ones, measured): 32 bytes kept per sample (a float64 quaternion) add 112 KiB, 20 %
+    assert abs(long - short) < MARGIN and long < 1.15 * short, (short, long)
 
 
 def test_session_chunks_continue_one_session():
