@@ -265,6 +265,24 @@ class Condition:
     chain3: bool = False
     """Three segments, hinges /a:/b and /b:/c (both joints scored)."""
     seeds: int = 3
+    estimate_axes: bool = False
+    """the axes omitted from ``--constraint``: ours estimates them from the data (core.joint_axes);
+    qmt is still given the true axis (the published method is)."""
+    mount_deg: Optional[tuple] = None
+    """(lo, hi) deg: each sensor strapped with its hinge axis this far from the nominal one (the
+    sensor's y), in a random direction per seed (else the fixed oblique axes of ``AXES``)."""
+    gyro_bias_deg: float = 0.5
+    """deg/s: each sensor's gyro bias, each component uniform in +-this."""
+    acc_bias: float = 0.0
+    """m/s^2: each accelerometer's offset, each component uniform in +-this (a consumer IMU: 0.1-0.3)."""
+    acc_scale: float = 0.0
+    """each accelerometer axis' scale error, uniform in +-this (relative)."""
+    field: str = 'clean'
+    """'disturbed': B's field turns up to 40 deg about the vertical and its norm changes by up to
+    25 % (steel); only the 9D column reads the magnetometers."""
+    clock_ppm: float = 0.0
+    """the sensors' clock runs this much fast: the stamps are the sensor's, the motion happens at
+    stamp * (1 + ppm 1e-6) (no jitter: stamps from the sensor are periodic)."""
 
 
 CONDITIONS = (
@@ -280,6 +298,25 @@ CONDITIONS = (
     Condition('soft 3 deg + play 3 deg, 60 Hz jitter', rate_hz=60.0, jitter=0.1, soft_deg=3.0, play_deg=3.0),
     Condition('pendulum, clean field', pendulum=True),
     Condition('chain /a:/b, /b:/c', chain3=True),
+    # the axes omitted (estimated by core.joint_axes from the data; qmt still given the true axis)
+    Condition('rigid, 100 Hz, axes estimated', estimate_axes=True),
+    Condition('rigid, 50 Hz, 10 % jitter, axes estimated', rate_hz=50.0, jitter=0.1, estimate_axes=True),
+    Condition('rigid, play 3 deg in 2nd axis, axes estimated', play_deg=3.0, estimate_axes=True),
+    Condition('soft tissue 3 deg, axes estimated', soft_deg=3.0, estimate_axes=True),
+    Condition('pendulum, clean field, axes estimated', pendulum=True, estimate_axes=True),
+    Condition('chain /a:/b, /b:/c, axes estimated', chain3=True, estimate_axes=True),
+    # what real recordings have beside: axes 20-40 deg off the sensor's y, a consumer IMU's
+    # accelerometer offsets and scale errors, 2 deg/s gyro bias, a disturbed field (only the 9D
+    # column reads it), the sensor's own periodic stamps on a clock 50 ppm fast, minutes long
+    *(Condition(f'real traits, 286 Hz, 3 min{", axes estimated" if est else ""}', rate_hz=286.0, duration=180.0,
+                mount_deg=(20.0, 40.0), gyro_bias_deg=2.0, acc_bias=0.3, acc_scale=0.02, field='disturbed',
+                clock_ppm=50.0, seeds=2, estimate_axes=est) for est in (False, True)),
+    *(Condition(f'real traits + soft 3 deg, 200 Hz, 5 min{", axes estimated" if est else ""}', rate_hz=200.0,
+                duration=300.0, soft_deg=3.0, mount_deg=(20.0, 40.0), gyro_bias_deg=2.0, acc_bias=0.3,
+                acc_scale=0.02, field='disturbed', clock_ppm=50.0, seeds=1, estimate_axes=est) for est in (False, True)),
+    Condition('real traits, pendulum, 200 Hz, 3 min, axes estimated', rate_hz=200.0, duration=180.0, pendulum=True,
+              mount_deg=(20.0, 40.0), gyro_bias_deg=2.0, acc_bias=0.3, acc_scale=0.02, clock_ppm=50.0, seeds=2,
+              estimate_axes=True),
 )
 FINE_HZ = 1000.0
 """the truth is made on this grid, then sampled at the condition's (irregular) stamps."""
@@ -318,7 +355,7 @@ def _segments(c: Condition, seed: int) -> tuple[np.ndarray, list[np.ndarray], li
         M = sc._rot_between(jb, ja)
         R_b = R_a @ Rotation.from_rotvec(theta[:, None] * ja).as_matrix() @ M
         return t, [R_a, R_b], [(ja, jb)]
-    ax = AXES['hinge']
+    ax = AXES['hinge'] if c.mount_deg is None else ((0.0, 1.0, 0.0), (0.0, 1.0, 0.0))
     ch = sc.make_chain('hinge', duration=c.duration, rate_hz=FINE_HZ, seed=seed, axis_a=ax[0], axis_b=ax[1],
                        still=c.still)
     segs, joints = [ch.R_a, ch.R_b], [(np.asarray(ch.axis_a), np.asarray(ch.axis_b))]
@@ -336,17 +373,53 @@ def _segments(c: Condition, seed: int) -> tuple[np.ndarray, list[np.ndarray], li
     return ch.t, segs, joints
 
 
-def _imu(R: np.ndarray, t: np.ndarray, rng, bias) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """REP 145 readings at stamps t of a sensor whose orientation is R (n, 3, 3): gyro the mean
-    rate over the interval ending at each stamp (exact), accelerometer gravity, field the Earth's;
-    noise and gyro bias as core.twoseg's make_chain."""
+def _mounted(c: Condition, seed: int, segs: list, joints: list) -> tuple[list, list]:
+    """Each sensor strapped on its segment turned by ``c.mount_deg`` (a random angle in the range
+    about a random axis perpendicular to the nominal hinge axis y, per sensor and seed): the
+    sensor's rotation R_seg @ M, each axis in it M^T j. The hinges of ``_segments`` are then
+    made about y in both segments (``AXES`` not used), so each axis is that far off y."""
+    from scipy.spatial.transform import Rotation
+    if c.mount_deg is None:
+        return segs, joints
+    rng = np.random.default_rng(4000 + seed)
+    Ms = []
+    for _ in segs:
+        phi = rng.uniform(0.0, 2.0 * np.pi)
+        u = np.array([math.cos(phi), 0.0, math.sin(phi)])  # perpendicular to y
+        Ms.append(Rotation.from_rotvec(math.radians(rng.uniform(*c.mount_deg)) * u).as_matrix())
+    segs = [R @ M for R, M in zip(segs, Ms)]
+    joints = [(Ms[k].T @ ja, Ms[k + 1].T @ jb) for k, (ja, jb) in enumerate(joints)]
+    return segs, joints
+
+
+def _imu(R: np.ndarray, t: np.ndarray, rng, bias, acc_error=None, field=None
+         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """REP 145 readings at (true) times t of a sensor whose orientation is R (n, 3, 3): gyro the mean
+    rate over the interval ending at each sample (exact), accelerometer gravity, field the Earth's
+    (``field``: (n, 3) world field instead); noise and gyro bias as core.twoseg's make_chain;
+    ``acc_error``: (offset (3,) m/s^2, scale (3,)) of the accelerometer."""
     from scipy.spatial.transform import Rotation
     n = len(R)
     rel = Rotation.from_matrix(np.swapaxes(R[:-1], 1, 2) @ R[1:]).as_rotvec() / np.diff(t)[:, None]
     gyr = np.vstack([rel[:1], rel]) + bias + rng.normal(0, 0.005, (n, 3))
     acc = np.einsum('nji,j->ni', R, [0.0, 0.0, 9.80665]) + rng.normal(0, 0.05, (n, 3))
-    mag = np.einsum('nji,j->ni', R, sc.EARTH_FIELD) + rng.normal(0, 0.3e-6, (n, 3))
+    if acc_error is not None:
+        acc = acc * (1.0 + acc_error[1]) + acc_error[0]
+    if field is None:
+        mag = np.einsum('nji,j->ni', R, sc.EARTH_FIELD)
+    else:
+        mag = np.einsum('nji,nj->ni', R, field)
+    mag = mag + rng.normal(0, 0.3e-6, (n, 3))
     return gyr, acc, mag
+
+
+def _disturbed_field(t: np.ndarray, duration: float) -> np.ndarray:
+    """(n, 3) world field at B in a disturbed lab: the Earth's turned up to 40 deg about the vertical
+    and scaled by up to 1.25, both slowly (steel the segment moves near)."""
+    from scipy.spatial.transform import Rotation
+    ph = 0.5 - 0.5 * np.cos(2 * np.pi * t / max(duration, 1e-9) * 2.0)
+    f = Rotation.from_rotvec((math.radians(40.0) * ph)[:, None] * np.array([0.0, 0.0, 1.0])).apply(sc.EARTH_FIELD)
+    return f * (1.0 + 0.25 * np.sin(2 * np.pi * t / 23.0) ** 2)[:, None]
 
 
 @dataclass
@@ -362,7 +435,9 @@ def make_recording(c: Condition, seed: int) -> Recording:
     from scipy.spatial.transform import Rotation, Slerp
     rng = np.random.default_rng(2000 + seed)
     tf, segs, joints = _segments(c, seed)
+    segs, joints = _mounted(c, seed, segs, joints)
     t = _stamps(c, rng)
+    traits = np.random.default_rng(5000 + seed)  # the real-data traits' own draws (the rows before keep theirs)
     prefixes = ['/lab/a', '/lab/b', '/lab/c'][:len(segs)]
     out = Recording(prefixes, [], [], [], joints)
     for k, R in enumerate(segs):
@@ -371,14 +446,19 @@ def make_recording(c: Condition, seed: int) -> Recording:
             if which == 'both' or which == 'ab'[min(k, 1)]:
                 keep &= ~((t >= a) & (t < b))
         tk = t[keep]
-        Rs = Slerp(tf, Rotation.from_matrix(R))(tk).as_matrix()
+        tt = np.minimum(tk * (1.0 + 1e-6 * c.clock_ppm), tf[-1])  # when the samples were taken
+        Rs = Slerp(tf, Rotation.from_matrix(R))(tt).as_matrix()
         Rsens = Rs
         if c.soft_deg:
             Rsens = Rs @ Rotation.from_rotvec(_band(rng, tk, math.radians(c.soft_deg))).as_matrix()
-        bias = np.radians(0.5) * rng.uniform(-1, 1, 3)
+        bias = np.radians(c.gyro_bias_deg) * rng.uniform(-1, 1, 3)
+        acc_error = None
+        if c.acc_bias or c.acc_scale:
+            acc_error = (c.acc_bias * traits.uniform(-1, 1, 3), c.acc_scale * traits.uniform(-1, 1, 3))
+        field = _disturbed_field(tt, c.duration) if c.field == 'disturbed' and k >= 1 else None
         out.stamps.append(tk)
         out.truth.append(Rs)
-        out.signals.append(_imu(Rsens, tk, rng, bias))
+        out.signals.append(_imu(Rsens, tt, rng, bias, acc_error, field))
     return out
 
 
@@ -395,8 +475,11 @@ def _write_bag(path: Path, rec: Recording) -> None:
             bag.write(f'{p}/imu/data_raw', wr.IMU, stamp, wr.imu_msg(stamp, frame, a, g))
 
 
-def _spec(rec: Recording, k: int) -> str:
+def _spec(rec: Recording, k: int, estimate: bool = False) -> str:
+    """Joint k's ``--constraint`` (``estimate``: without axes, for core.joint_axes to estimate)."""
     ja, jb = rec.joints[k]
+    if estimate:
+        return f'{rec.prefixes[k]}:{rec.prefixes[k + 1]}:hinge'
     return f'{rec.prefixes[k]}:{rec.prefixes[k + 1]}:hinge:{",".join(map(str, ja))}:{",".join(map(str, jb))}'
 
 
@@ -419,15 +502,17 @@ def _score(rec: Recording, k: int, ta: np.ndarray, qa: np.ndarray, tb: np.ndarra
     return sc.relative_error_deg(Ra, Rb, qa[ia], qb[ib])
 
 
-def _ours(rec: Recording, work: Path, smooth: bool) -> list[np.ndarray]:
-    """Each joint's errors through ``wimu process --constraint`` (no --rate: measured)."""
+def _ours(rec: Recording, work: Path, smooth: bool, estimate: bool = False) -> list[np.ndarray]:
+    """Each joint's errors through ``wimu process --constraint`` (no --rate: measured; ``estimate``:
+    the axes omitted)."""
     from wimu_ros.bag.processor import ProcessOptions, process
     from test_constraint_process import orientations
     src, out = work / 'in.bag', work / ('smooth.bag' if smooth else 'causal.bag')
     if not src.exists():
         _write_bag(src, rec)
     process(src, out, ProcessOptions(method='fused', fused_preset='default', prefixes=list(rec.prefixes),
-                                     constraints=[_spec(rec, k) for k in range(len(rec.joints))], smooth=smooth),
+                                     constraints=[_spec(rec, k, estimate) for k in range(len(rec.joints))],
+                                     smooth=smooth),
             progress=_Quiet())
     got = [orientations(out, p) for p in rec.prefixes]
     got = [(s * 1e-9 - 1000.0, q) for s, q in got]
@@ -484,9 +569,12 @@ def _nine(rec: Recording) -> list[np.ndarray]:
 HELDOUT_METHODS = ('9D fused', 'qmt headingCorrection', 'ours (live, causal)', 'ours --smooth')
 
 
-def heldout(quick: bool = False, progress=print) -> dict:
+def heldout(quick: bool = False, progress=print, only: Optional[str] = None) -> dict:
+    """The held-out-like table (``only``: the conditions whose name contains it)."""
     rows = {}
     for c in CONDITIONS:
+        if only and only not in c.name:
+            continue
         seeds = 1 if quick else c.seeds
         errs: dict[str, list] = {m: [] for m in HELDOUT_METHODS}
         for seed in range(seeds):
@@ -494,8 +582,8 @@ def heldout(quick: bool = False, progress=print) -> dict:
             rec = make_recording(cq, seed)
             with tempfile.TemporaryDirectory(prefix='wimu-bench-heldout-') as tmp:
                 for name, fn in (('9D fused', lambda: _nine(rec)), ('qmt headingCorrection', lambda: _qmt(rec)),
-                                 ('ours (live, causal)', lambda: _ours(rec, Path(tmp), False)),
-                                 ('ours --smooth', lambda: _ours(rec, Path(tmp), True))):
+                                 ('ours (live, causal)', lambda: _ours(rec, Path(tmp), False, cq.estimate_axes)),
+                                 ('ours --smooth', lambda: _ours(rec, Path(tmp), True, cq.estimate_axes))):
                     errs[name].append(np.concatenate(fn()))
         rows[c.name] = {m: {'rmse_deg': float(np.sqrt(np.mean(np.concatenate(v) ** 2))),
                             'max_deg': float(np.max(np.concatenate(v)))} for m, v in errs.items()}
@@ -523,6 +611,7 @@ def main(argv=None) -> int:
     ap.add_argument('--no-live', action='store_true', help='skip the live CPU part (no ROS)')
     ap.add_argument('--only', choices=('heldout', 'synthetic', 'arm'), help='run only this part (heldout: the held-out-like '
                     'table; synthetic: the synthetic chains table; arm: the simulated arm through wimu process)')
+    ap.add_argument('--rows', metavar='TEXT', help='heldout: only the conditions whose name contains TEXT')
     ap.add_argument('--json', metavar='FILE')
     args = ap.parse_args(argv)
     seeds = args.seeds or (1 if args.quick else 3)
@@ -532,7 +621,7 @@ def main(argv=None) -> int:
         print(f'held-out-like hinge chains (relative orientation after {SKIP_S:.0f} s, RMSE deg; '
               f'{"1 seed" if args.quick else "3 seeds (10 min: 1)"}); {QMT_NOTE}')
         print(f'{"condition":40s}' + ''.join(f'{m[:9]:>10s}' for m in HELDOUT_METHODS))
-        result['heldout'] = heldout(args.quick)
+        result['heldout'] = heldout(args.quick, only=args.rows)
         if args.only == 'heldout':
             return _done(result, args)
     if args.only != 'arm':

@@ -436,7 +436,13 @@ def test_axis_estimate_on_a_worker_gives_the_same_output_and_the_chain_goes_on_m
     assert [(r.prefix, r.stamp, r.quat) for r in slow_out] == [(r.prefix, r.stamp, r.quat) for r in ref]
     j = cc.joints['/b']
     assert j.has_axes and 'axes estimated' in j.axes_message
-    assert min(e[0] for e in j.estimates) > 14.0  # the constraint started after the due stamp
+    # the axes took effect at the due stamp (14 s): the samples released before it kept the
+    # child's 6D heading, those after are turned; the pairs collected meanwhile went through the
+    # window estimates then (``_backfill``), so the estimates reach back to the start
+    b = [r for r in slow_out if r.prefix == '/b']
+    assert all(r.quat == tuple(rb['quat6d'][k]) for k, r in enumerate(b) if r.stamp < 14.0)
+    assert any(r.quat != tuple(rb['quat6d'][k]) for k, r in enumerate(b) if 14.0 <= r.stamp < 14.1)
+    assert min(e[0] for e in j.estimates) < 1.0 and j.sources.count('constraint') > 25
 
 
 def test_start_hold_in_combined_mode_waits_for_the_constraint_not_the_magnetometer():

@@ -57,7 +57,9 @@ def test_live_elbow_constraint_equals_offline(tmp_path, ros_env, case):
     (``constraint_hold``) and the joint_angles node capturing a posture then
     (``reference_window``), as ``wimu process --reference-window`` does.
     ``estimated_axes``: 30 s, the axes omitted: estimated from the first 20 s on the node's
-    worker thread (the node goes on publishing), in effect 2 s of stamps later in both."""
+    worker thread, in effect 2 s of stamps later in both; ``wimu process`` then holds the
+    start until the axes and the heading are known (its default with axes to estimate), the
+    node with ``constraint_hold`` the same."""
     hold = case == 'hold'
     duration = 30.0 if case == 'estimated_axes' else 16.0
     ch = sc.make_chain('elbow', duration=duration, seed=11, disturb=math.radians(50.0),
@@ -65,7 +67,7 @@ def test_live_elbow_constraint_equals_offline(tmp_path, ros_env, case):
     src = tmp_path / 'in.bag'
     write_chain_bag(src, ch, prefixes=(UA, FA))
     rec_path = tmp_path / 'live.bag'
-    extra = ['constraint_hold:=60.0'] if hold else []
+    extra = ['constraint_hold:=60.0'] if hold else ['constraint_hold:=600.0'] if case == 'estimated_axes' else []
     elbow = ['constraints:=["/wimu/upper_arm:/wimu/forearm:elbow"]' if case == 'estimated_axes'
              else 'constraint:=elbow']
     joint = ['method:=fused', 'max_skew:=0.001'] + (['reference_window:=[0.5, 2.5]'] if hold else [])
@@ -103,25 +105,39 @@ def test_live_elbow_constraint_equals_offline(tmp_path, ros_env, case):
     report = process(src, offline, ProcessOptions(method='fused', fused_preset='default', rate_hz=100.0,
                                                   max_skew=0.001, constraints=[spec],
                                                   reference_window=(0.5, 2.5) if hold else (0.0, 0.0)))
-    assert hold == any('start hold' in n and 'established' in n for n in report.notes), report.notes
+    assert (case != 'nominal') == any('start hold' in n and 'established' in n for n in report.notes), report.notes
     assert hold == any(n.startswith('mounting upper_arm') for n in report.notes), report.notes
     n = len(ch.t)
+    late = 1_024_000_000_000  # ns: 24 s into the bag (it starts at 1000 s)
     for prefix in (UA, FA):
         sl, ql = orientations(rec_path, prefix)
         so, qo = orientations(offline, prefix)
         assert len(so) == n
+        if case == 'estimated_axes':
+            # the 22 s held come out in one burst of 2 x 2200 samples, more than a publisher's and
+            # a subscription's history keep (QoS depth 1000): of the start only some reach the
+            # recorder live (all of them idle, about 2000 of 3000 beside a CPU hog); every one
+            # after the burst does, and each equals the offline one
+            at = np.searchsorted(so, sl)
+            assert np.array_equal(so[at], sl) and set(so[so >= late].tolist()) <= set(sl.tolist())
+            np.testing.assert_allclose(ql, qo[at], atol=1e-9, rtol=0)
+            continue
         # the node holds back only the samples the other sensor has not passed yet
         assert n - 5 <= len(sl) <= n and np.array_equal(sl, so[:len(sl)])
         np.testing.assert_allclose(ql, qo[:len(sl)], atol=1e-9, rtol=0)
     live, est = joint_series(rec_path), joint_series(offline)
-    assert len(live) >= n - 5 and set(live) <= set(est)
+    if case == 'estimated_axes':  # (the joint_angles node got only part of the burst, as above)
+        assert len([t for t in est if t >= late]) > 500 and {t for t in est if t >= late} <= set(live)
+        assert set(live) <= set(est)
+    else:
+        assert len(live) >= n - 5 and set(live) <= set(est)
     for t in live:
         np.testing.assert_allclose(live[t], est[t], atol=1e-9, rtol=0)
     # the forearm is right in the upper arm's heading frame (the truth)
     _, qa = orientations(offline, UA)
     _, qb = orientations(offline, FA)
     e = sc.relative_error_deg(ch.R_a, ch.R_b, qa, qb)
-    assert float(np.sqrt(np.mean(e[2500 if case == 'estimated_axes' else 1000:] ** 2))) < 3.0
+    assert float(np.sqrt(np.mean(e[1000:] ** 2))) < 3.0  # (estimated axes: the start held until they are known)
     # /diagnostics: the joint's status, OK with its confidence by the end
     with BagReader(rec_path) as bag:
         st = [s for _, _, _, m in bag.messages(['/diagnostics']) for s in m.status

@@ -184,7 +184,9 @@ def test_evaluate_reports_the_confidence_and_elbow_angles_are_right(tmp_path):
 
 def test_process_estimates_omitted_axes(tmp_path):
     """No axes in --constraint: core.joint_axes estimates them from the first 20 s of
-    motion (the chain uncorrected until then), and the constraint runs with them."""
+    motion, and the constraint runs with them; the start is held until they and the heading
+    are known, then given out turned by the heading estimated about each sample (before: the
+    child in its own 6D heading until 22 s: 8-18 deg RMS per 5 s here; now 1.2-1.8)."""
     for kind, axes in (('hinge', ((0.2, 0.9, 0.3), (-0.4, 0.8, 0.1))), ('elbow', (None, None))):
         ch = sc.make_chain(kind, duration=50.0, seed=1, disturb=math.radians(60.0), axis_a=axes[0], axis_b=axes[1])
         write_chain_bag(tmp_path / f'{kind}.bag', ch)
@@ -192,5 +194,7 @@ def test_process_estimates_omitted_axes(tmp_path):
                          '--constraint', f'{PA}:{PB}:{kind}')
         assert r.returncode == 0, r.stderr
         assert f'wimu process: constraint {PA}:{PB}:{kind}: axes estimated: A [' in r.stderr
+        assert "start hold: " in r.stderr and "held until the joints' headings were established" in r.stderr
         e = rel_error(ch, tmp_path / f'{kind}_out.bag')
-        assert float(np.sqrt(np.mean(e[3000:] ** 2))) < 2.5, kind
+        assert float(np.sqrt(np.mean(e[1000:] ** 2))) < 2.5, kind
+        assert float(np.sqrt(np.mean(e[1000:2200] ** 2))) < 3.0, kind  # before the axes were known

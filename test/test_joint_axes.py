@@ -235,7 +235,21 @@ def test_joint_axes_file_errors_name_the_file_and_field(tmp_path):
 def test_an_elbow_is_not_taken_for_a_hinge():
     d = twoseg.make('elbow', 20.0, RATE, seed=1)
     e = jx.estimate_hinge_axes(d.gyr_a, d.gyr_b, d.acc_a, d.acc_b, RATE)
-    assert not e.ok and 'does not fit a hinge joint' in e.message
+    assert not e.ok and 'does not fit a hinge joint' in e.message and 'world axes' in e.message
+    g = jx.estimate_hinge_axes(d.gyr_a, d.gyr_b, d.acc_a, d.acc_b, RATE, refine=False)
+    assert not g.ok and 'does not fit a hinge joint (RMS residual / RMS rate' in g.message
+
+
+def test_a_hinge_on_soft_tissue_is_still_a_hinge():
+    """8 deg RMS of soft tissue adds its rates to the gyros (the gyro cost's RMS residual is
+    0.27-0.40 of the RMS rate, above the 0.25 a 2-DoF joint is told by): the world axes after
+    the orientation fit still agree within a few deg, so the axes are taken (they were refused)."""
+    for seed in range(4):
+        d = twoseg.make('hinge', 20.0, RATE, seed=seed, gyro_noise=0.01, gyro_bias=0.02, soft_tissue_deg=8.0)
+        e = jx.estimate_hinge_axes(d.gyr_a, d.gyr_b, d.acc_a, d.acc_b, RATE)
+        assert e.ok, (seed, e.message)
+        sign = 1.0 if float(np.dot(e.axis_a, d.axis_a)) > 0 else -1.0  # the same for both: one line
+        assert deg(sign * e.axis_a, d.axis_a) < 2.0 and deg(sign * e.axis_b, d.axis_b) < 2.0, seed
 
 
 # ------------------------------------------------------------------ the package's simulator

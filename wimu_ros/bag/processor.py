@@ -469,8 +469,10 @@ class JointMerger:
 
 
 OFFLINE_HOLD = 600.0
-"""s: the start hold of ``wimu process`` with a constraint and a reference window (offline
-the delay costs nothing)."""
+"""s: the start hold of ``wimu process`` with a constraint and a reference window, or with a
+hinge or elbow constraint whose axes are estimated from the data (offline the delay costs
+nothing: the start comes out once the axes and the heading are known, turned by the
+heading estimated about each sample, instead of in the child's own 6D heading)."""
 
 
 def _constraint_stage(opts: ProcessOptions, tracks: dict[str, SensorTrack]
@@ -483,7 +485,9 @@ def _constraint_stage(opts: ProcessOptions, tracks: dict[str, SensorTrack]
         raise core_constraint.ConstraintError(f'--constraint needs --method fused (the gyroscope and '
                                               f'VQF), not {opts.method}')
     method = next(iter(tracks.values())).method  # the same fused settings for every sensor
-    hold = opts.constraint_hold or (OFFLINE_HOLD if opts.capture_window is not None else 0.0)
+    estimated = any(sp.kind in core_constraint.AXIS_KINDS and sp.axis_a is None
+                    for sp in map(core_constraint.parse_spec, specs))
+    hold = opts.constraint_hold or (OFFLINE_HOLD if opts.capture_window is not None or estimated else 0.0)
     stage = core_constraint.OfflineConstraints(specs, list(tracks), opts.constraint_mode,
                                                opts.rate_hz or FALLBACK_HZ, opts.smooth,
                                                core_constraint.Settings(startup_hold=float(hold)),

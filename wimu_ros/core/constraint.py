@@ -454,6 +454,11 @@ class _MagCheck:
         return self.dev[0] <= self.norm_tol and self.dev[1] <= self.dip_tol
 
 
+HINGE_SIGN_AGREEMENT = 0.5
+"""An estimated hinge's B axis is flipped only where its world vertical part runs against A's by
+more than this correlation (-1: opposite, 1: the same)."""
+
+
 def _axes_estimator(kind: str):
     """core.joint_axes' estimator for ``kind`` (None when that module is not there)."""
     try:
@@ -503,6 +508,8 @@ class JointEstimator:
         self.next_take: Optional[float] = None
         self.next_est: Optional[float] = None
         self.t_first = 0.0
+        self.t_origin: Optional[float] = None
+        """the stamp of the first pair (the axis estimates' messages count their spans from it)."""
         self.delta = 0.0
         """filtered offset at ``t_ref`` (rad)."""
         self.rate = 0.0
@@ -515,6 +522,8 @@ class JointEstimator:
         self._low_start: Optional[float] = None
         self.good: deque = deque()  # recent good estimates (t, delta, confidence, source)
         self._calib: list = []
+        self._backlog: list = []
+        """the rows of the axis estimate running and those collected since (``_backfill``)."""
         self.no_gyro = ''
         """prefix of a sensor of this joint whose latest sample had no gyroscope (live)."""
         self.axes_message = ''
@@ -547,6 +556,8 @@ class JointEstimator:
         if self._axes_job is not None:
             if t >= self._axes_due:
                 self._take_axes()
+            elif raw is not None:
+                self._backlog.append((t,) + raw)
             return
         if raw is None:
             return
@@ -555,6 +566,7 @@ class JointEstimator:
             return
         rows = self._calib
         self._calib = []
+        self._backlog = list(rows)
         self._axes_due = rows[-1][0] + self.s.axis_delay
         self._axes_span = (rows[0][0], rows[-1][0])
         if self.executor is not None:
@@ -571,11 +583,24 @@ class JointEstimator:
             ok, axis_a, axis_b, message = job.result()
         except Exception as exc:  # the worker was stopped (the node is shutting down)
             ok, axis_a, axis_b, message = False, None, None, f'axis estimation failed: {exc!r}'
+        backlog, self._backlog = self._backlog, []
         if ok:
             self.axis_a, self.axis_b = axis_a, axis_b
+            self._backfill(backlog)
         else:
             self.axes_failed.append((*self._axes_span, message))
         self.axes_message = message + ('' if done else ' (the chain waited for it)')
+
+    def _backfill(self, rows: list) -> None:
+        """The pairs collected while the axes were not known (the estimate's and those since,
+        rows (t, gyr_a, gyr_b, acc_a, acc_b, q_a, q_b)) through the window estimates with the
+        axes now known, as ``add`` takes them: the heading offset is then established as if the
+        axes had been given from the start of the data, and its estimates reach back there (a
+        start hold turns its samples by them, ``offset_back``). Hinge, 60 s at 100 Hz, held-out-like
+        (benchmarks/constraint.py): the offset is good from the first sample published after
+        the axes; before, the first window after them was the only estimate."""
+        for r in rows:
+            self._pair(r[0], r[5], r[6], None)
 
     def _axes_from(self, rows: list) -> tuple[bool, Optional[tuple], Optional[tuple], str]:
         """(ok, axis A, axis B, message) from the collected rows (pure: runs on a worker)."""
@@ -586,16 +611,19 @@ class JointEstimator:
         # the rate of these samples from their stamps (core.rate); the configured one if they cannot tell
         rate = estimate_rate(np.array([r[0] for r in rows], dtype=float)) or self.rate_hz
         try:
-            res = est(arr[0], arr[1], arr[2], arr[3], rate, quat_a=arr[4], quat_b=arr[5])
+            res = est(arr[0], arr[1], arr[2], arr[3], rate, quat_a=arr[4], quat_b=arr[5],
+                      t0=rows[0][0] - (rows[0][0] if self.t_origin is None else self.t_origin))
         except Exception as exc:  # the estimator refused this data: try the next span
             return False, None, None, f'axis estimation failed: {exc}'
         if res.ok:
             ja, jb = np.asarray(res.axis_a, float), np.asarray(res.axis_b, float)
             if self.spec.kind == 'hinge':
-                # the estimate fixes each axis only up to its sign; the hinge is one line in
-                # space, so both world axes point the same way up or down (the 6D frames share it)
+                # the hinge is one line in space, so both world axes point the same way up or
+                # down (the 6D frames share the vertical): a clear disagreement flips B's; an axis
+                # about horizontal all along (a pendulum) leaves the estimator's own sign (its
+                # gyro test and orientation fit decide it there; the vertical parts are noise)
                 za, zb = rotate_rows(arr[4], ja)[:, 2], rotate_rows(arr[5], jb)[:, 2]
-                if float(za @ zb) < 0:
+                if float(za @ zb) < -HINGE_SIGN_AGREEMENT * 0.5 * float(za @ za + zb @ zb):
                     jb = -jb
             axis_a, axis_b = tuple(float(x) for x in ja), tuple(float(x) for x in jb)
             return True, axis_a, axis_b, (f'axes estimated: A {np.round(axis_a, 3).tolist()}, '
@@ -615,6 +643,7 @@ class JointEstimator:
         if self.n_good:
             self.delta, self.rate, self.t_ref = self.offset_at(t), 0.0, t
         self._calib = []
+        self._backlog = []  # (rows before the gap: in the 6D frames of before)
         self.restarts.append((t_gone, t))
         self._quick = True
 
@@ -625,6 +654,8 @@ class JointEstimator:
         ``raw``: (gyr_a, gyr_b, acc_a, acc_b, q_a, q_b) for the axis estimate."""
         s = self.s
         window = s.hinge_window if self.spec.kind == 'hinge' else s.window
+        if self.t_origin is None:
+            self.t_origin = t
         if self.next_take is not None and t < self.next_take - 0.5 / s.data_rate - window:
             self.pairs.clear()  # the clock went back: start the window again
             self.next_take = self.next_est = None
@@ -635,6 +666,13 @@ class JointEstimator:
             if not self.has_axes:
                 self.status.message = self.axes_message or 'collecting motion for the joint axes'
                 return
+        self._pair(t, q_a, q_b, mag_delta)
+
+    def _pair(self, t: float, q_a: Sequence[float], q_b: Sequence[float], mag_delta: Optional[float]) -> None:
+        """``add`` of a joint with its axes: the pair into the window when it is taken, and the
+        window estimate when one is due."""
+        s = self.s
+        window = s.hinge_window if self.spec.kind == 'hinge' else s.window
         if self.next_take is not None and t < self.next_take:
             return
         self.next_take = t + 1.0 / s.data_rate
@@ -740,6 +778,21 @@ class JointEstimator:
             return self.delta
         dt = max(0.0, min(t - self.t_ref, self.s.max_extrapolate))
         return wrap(self.delta + self.rate * dt)
+
+    def offset_back(self, t: np.ndarray) -> np.ndarray:
+        """The offsets at stamps t already passed, for samples held until now (the start hold):
+        the estimates used so far (the constraint's where it has any) smoothed on both sides of
+        each stamp as ``--smooth`` does (``smooth_offsets``); after the last of them, and with
+        none, ``offset_at``."""
+        t = np.asarray(t, dtype=float)
+        out = np.array([self.offset_at(x) for x in t.tolist()])
+        own = [e for e, src in zip(self.estimates, self.sources) if src == 'constraint']
+        use = own or [e for e, src in zip(self.estimates, self.sources) if src != 'held']
+        if use:
+            te, de, ce = (np.array(x, dtype=float) for x in zip(*use))
+            before = t <= te[-1]
+            out[before] = smooth_offsets(te, de, ce, t[before], 0.5 * self.s.fit_span, 0.0)
+        return out
 
     def _estimate(self, t: float, window: Optional[tuple] = None) -> None:
         """The window estimate at pair stamp t and its use. ``window``: (estimate, source,
@@ -955,8 +1008,9 @@ class ChainCorrector:
     def _hold(self, end: bool = False) -> list[Released]:
         """Keep released samples while the start hold lasts; once every joint has ``startup``
         good estimates (or ``startup_hold`` s have passed, or the recording ends) give them
-        all out, each corrected child turned by the offsets of that moment (the offset at its
-        own stamp, as ``JointEstimator.offset_at`` carries it back: the level established)."""
+        all out, each corrected child turned by the offsets known at that moment at its own
+        stamp (``JointEstimator.offset_back``: the estimates so far smoothed about it; axes
+        estimated meanwhile reach back to the start, ``JointEstimator._backfill``)."""
         if not self._held:
             return []
         last = self._held[-1][0].stamp
@@ -970,9 +1024,17 @@ class ChainCorrector:
                              'the hold ended without every joint established (too little motion?)'
                              if timed_out else 'the end of the recording (no heading established)'))
         released = []
-        for r, q6, root in self._held:
+        stamps = np.array([h[0].stamp for h in self._held], dtype=float)
+        back: dict[str, list] = {}  # each corrected prefix's joints' offsets up the chain, at every held stamp
+        for p in {h[0].prefix for h in self._held if h[1] is not None}:
+            total, q = np.zeros(len(stamps)), p
+            while q in self.parent:
+                total = total + self.joints[q].offset_back(stamps)
+                q = self.parent[q]
+            back[p] = total.tolist()
+        for k, (r, q6, root) in enumerate(self._held):
             if q6 is not None:
-                r.quat = turn_z(q6, self._joint_offset(r.prefix, r.stamp) + root)
+                r.quat = turn_z(q6, back[r.prefix][k] + root)
             released.append(r)
         self._held = []
         return released

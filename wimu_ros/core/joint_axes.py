@@ -98,8 +98,16 @@ ELBOW_FULL_SENSITIVITY = 0.25
 """per rad: the elbow cost's smallest sensitivity that counts as excitation 1."""
 MAX_MISFIT = {'hinge': 0.25, 'elbow': 0.2}
 """Above this the joint is not the kind asked for: the hinge's RMS residual relative to
-the RMS gyro rate (a 2-DoF elbow gives about 0.35, a hinge with 3 deg of soft tissue
-0.1-0.2), the elbow's RMS residual (cosine)."""
+the RMS gyro rate (without orientations, ``refine=False``: a 2-DoF elbow gives 0.34-0.58, a
+hinge with 3 deg of soft tissue 0.1-0.3), the elbow's RMS residual (cosine)."""
+MAX_HINGE_AXIS_MISFIT_DEG = 15.0
+"""deg: a refined hinge (orientations given or VQF 6D) is not a hinge when the two world axes
+R_a j_a and Rz(delta) R_b j_b are further apart than this (RMS angle after the orientation
+fit). The gyro cost's misfit does not tell soft tissue from a second degree of freedom: soft
+tissue at a few Hz adds its rates to the gyros (``benchmarks/constraint.py`` held-out-like
+chains, 3 deg RMS: 0.26-0.29 > 0.25, good axes refused), while the orientations keep its
+angle: hinges 0.4 deg rigid, 2.8 with 3 deg of play, 3.4 / 6.7 with 3 / 6 deg of soft tissue;
+2-DoF elbows (``core.twoseg``) 30-35 deg."""
 CARRY_PRIOR = 0.3
 """Standard deviation of the elbow's constant c = cos(angle between flexion and pronation axis)
 in its prior c ~ N(0, CARRY_PRIOR^2): the axes are near perpendicular (within about 17 deg).
@@ -461,10 +469,16 @@ def estimate_hinge_axes(gyr_a, gyr_b, acc_a, acc_b, rate_hz, quat_a=None, quat_b
     jb = s * jb
     extra: dict = {}
     sign = None
+    rate_rms = float(np.sqrt(np.mean(np.sum(np.vstack([sa, sb]) ** 2, axis=1))))
+    misfit = (rms / max(rate_rms, 1e-9), MAX_MISFIT['hinge'], 'RMS residual / RMS rate')
     if refine:
         Ra, Rb = inp.rotations()
         ja, jb, d0, d1 = _hinge_orientation_fit(Ra[use], Rb[use], inp.tau(use), ja, jb)
         rms = float(np.sqrt(np.mean(_hinge_residual(sa, sb, ja, jb) ** 2)))
+        u = np.einsum('nij,j->ni', Ra[use], ja)
+        v = _rz_apply(np.einsum('nij,j->ni', Rb[use], jb), d0 + d1 * inp.tau(use))
+        apart = np.degrees(np.arccos(np.clip(np.sum(u * v, axis=1), -1.0, 1.0)))
+        misfit = (float(np.sqrt(np.mean(apart ** 2))), MAX_HINGE_AXIS_MISFIT_DEG, 'RMS angle between the world axes, deg')
         # positive flexion as the elbow's: x_a x x_b = sin(angle) j, with the long axes from
         # the hinge's position seen from each sensor (sensor A proximal of it, B distal)
         R_ab = _relative(Ra, Rb, d0 + d1 * inp.tau(np.arange(len(ga))))
@@ -485,8 +499,7 @@ def estimate_hinge_axes(gyr_a, gyr_b, acc_a, acc_b, rate_hz, quat_a=None, quat_b
         note = '; '.join(x for x in (note, 'hinge sign by convention (largest component of axis_a positive): '
                                      'the joint position was not seen') if x)
     ja, jb = _unit(sign * ja), _unit(sign * jb)
-    rate_rms = float(np.sqrt(np.mean(np.sum(np.vstack([sa, sb]) ** 2, axis=1))))
-    return _verdict('hinge', ja, jb, rms, excitation, span, note, misfit=rms / max(rate_rms, 1e-9), **extra)
+    return _verdict('hinge', ja, jb, rms, excitation, span, note, misfit=misfit, **extra)
 
 
 def _numeric_jacobian(f, m: int, h: float = 1e-6) -> np.ndarray:
@@ -499,7 +512,9 @@ def _numeric_jacobian(f, m: int, h: float = 1e-6) -> np.ndarray:
 
 
 def _verdict(joint: str, ja, jb, rms: float, excitation: float, span, note: str = '',
-             misfit: Optional[float] = None, **extra) -> AxisEstimate:
+             misfit: Optional[tuple[float, float, str]] = None, **extra) -> AxisEstimate:
+    """The estimate, or ok=False when not finite, too little excited or a misfit
+    (``misfit``: (value, limit, what it is); None: the RMS residual against MAX_MISFIT)."""
     if not (np.all(np.isfinite(ja)) and np.all(np.isfinite(jb)) and math.isfinite(rms)):
         return _fail(joint, f'no finite estimate {_where(span)}', span, **extra)
     if excitation < MIN_EXCITATION:
@@ -507,11 +522,10 @@ def _verdict(joint: str, ja, jb, rms: float, excitation: float, span, note: str 
                + ('move both segments about different axes' if joint == 'hinge'
                   else 'flex and pronate the elbow while moving the upper arm'))
         return _fail(joint, msg, span, (ja, jb), rms, excitation, **extra)
-    misfit = rms if misfit is None else misfit
-    if misfit > MAX_MISFIT[joint]:
-        what = 'RMS residual' if joint == 'elbow' else 'RMS residual / RMS rate'
+    value, limit, what = (rms, MAX_MISFIT[joint], 'RMS residual') if misfit is None else misfit
+    if value > limit:
         return _fail(joint, f'the motion {_where(span)} does not fit a {joint} joint ({what} '
-                     f'{misfit:.3g} > {MAX_MISFIT[joint]:g})', span, (ja, jb), rms, excitation, **extra)
+                     f'{value:.3g} > {limit:g})', span, (ja, jb), rms, excitation, **extra)
     return AxisEstimate(ja, jb, rms, excitation, True, note, float(span[0]), float(span[1]), joint, **extra)
 
 
