@@ -525,6 +525,60 @@ def test_axes_from_too_little_motion_are_reported_with_their_span_and_retried():
     assert all(np.all(np.isfinite(np.concatenate(v))) for v in out.values())
 
 
+def _pendulum(duration: float = 50.0, rate: float = 100.0) -> tuple:
+    """A pendulum: A (the frame it hangs from) nearly still (1-3 deg of slow sway), B swinging
+    0.9 rad about A's y (horizontal). (t, R_a, R_b, per sensor (gyro, accel, mag))."""
+    t = np.arange(int(duration * rate)) / rate
+    sway = np.stack([0.02 * np.sin(2 * np.pi * 0.11 * t), 0.03 * np.sin(2 * np.pi * 0.07 * t + 1),
+                     0.05 * np.sin(2 * np.pi * 0.05 * t)], 1)
+    R_a = Rotation.from_rotvec(sway).as_matrix() @ Rotation.from_euler('z', 0.7).as_matrix()
+    theta = 0.9 * np.sin(2 * np.pi * 0.6 * t)
+    R_b = R_a @ Rotation.from_rotvec(theta[:, None] * np.array([0.0, 1.0, 0.0])).as_matrix() \
+        @ Rotation.from_euler('xz', [0.4, 1.1]).as_matrix()
+    rng = np.random.default_rng(7)
+    out = []
+    for R in (R_a, R_b):
+        w = Rotation.from_matrix(np.swapaxes(R[:-1], 1, 2) @ R[1:]).as_rotvec() * rate
+        gyr = np.vstack([w[:1], w]) + rng.normal(0, 0.005, (len(t), 3))
+        acc = np.einsum('nji,j->ni', R, [0.0, 0.0, 9.80665]) + rng.normal(0, 0.05, (len(t), 3))
+        mag = np.einsum('nji,j->ni', R, sc.EARTH_FIELD)
+        out.append((gyr, acc, mag))
+    return t, R_a, R_b, out
+
+
+@pytest.mark.parametrize('mode', ['magfree', 'combined'])
+def test_a_pendulum_without_axes_warns_per_span_and_never_publishes_nan(mode):
+    """A pendulum with the axes omitted: its frame A hardly turns, so the hinge axis in A is not
+    observable (any axis in A's horizontal plane fits with another heading: excitation 0.06-0.08
+    < 0.25); every 20 s span is refused with its own span named, the child keeps its own 6D
+    heading (magfree; never NaN), and ``combined`` falls back to the clean field's heading."""
+    t, R_a, R_b, sig = _pendulum()
+    res = {}
+    for p, (g, a, m) in zip(('/a', '/b'), sig):
+        r = FusedMethod(preset='default').batch(a, m, g, 0.01)
+        r.update(stamp=np.round((100.0 + t) * 1e9).astype(np.int64), gyro=g, accel=a, mag=m, dt=np.full(len(t), 0.01))
+        res[p] = r
+    stage = cs.OfflineConstraints(['/a:/b:hinge'], ['/a', '/b'], mode)
+    out = {}
+    for p in ('/a', '/b'):
+        for q, d in stage.feed(p, res[p]).items():
+            out.setdefault(q, []).append(d['quat'])
+    for q, d in stage.finish().items():
+        out.setdefault(q, []).append(d['quat'])
+    qa, qb = (np.concatenate(out[p]) for p in ('/a', '/b'))
+    assert len(qb) == len(t) and np.all(np.isfinite(qa)) and np.all(np.isfinite(qb))
+    notes = stage.notes()
+    spans = [n for n in notes if 'the joint axes not estimated from' in n]
+    assert [n.split(' from ')[1].split(':')[0] for n in spans] == ['0.0-20.0 s', '22.0-42.0 s'], notes
+    assert 'too little motion between 22.0 and 42.0 s (excitation 0.0' in spans[1], spans
+    e = sc.relative_error_deg(R_a, R_b, qa, qb)[1000:]
+    if mode == 'magfree':
+        np.testing.assert_array_equal(qb, res['/b']['quat6d'])
+        assert any('no usable estimate of the heading offset' in n for n in notes), notes
+    else:  # the magnetometers' heading offset (a clean field) while the constraint has none
+        assert float(np.sqrt(np.mean(e ** 2))) < 5.0
+
+
 @lru_cache(maxsize=None)
 def _bulk_case(kind: str, seed: int) -> dict[str, dict]:
     """Three sensors /a:/b:/c (the second joint's child from another recording) as ``wimu
