@@ -500,6 +500,18 @@ def test_real_data_shape_irregular_stamps_gaps_and_a_chain_through_wimu_process(
         assert rms < 2.5 and rms <= rms_q + 0.5, (rms, rms_q)
 
 
+def _through_stage(stage: cs.OfflineConstraints, res: dict) -> dict[str, list]:
+    """Each sensor's batch through the stage (one after the other, then finish): the output
+    quaternions per prefix, in pieces."""
+    out: dict[str, list] = {}
+    for p in res:
+        for q, d in stage.feed(p, res[p]).items():
+            out.setdefault(q, []).append(d['quat'])
+    for q, d in stage.finish().items():
+        out.setdefault(q, []).append(d['quat'])
+    return out
+
+
 def test_axes_from_too_little_motion_are_reported_with_their_span_and_retried():
     """Axes omitted, the chain still for its first 24 s: the first 20 s give no axes (a warning
     naming that span of the recording), the next span does; never NaN."""
@@ -511,12 +523,7 @@ def test_axes_from_too_little_motion_are_reported_with_their_span_and_retried():
                  dt=np.full(len(ch.t), 0.01))
         res[p] = r
     stage = cs.OfflineConstraints(['/a:/b:elbow'], ['/a', '/b'])
-    out = {}
-    for p in ('/a', '/b'):
-        for q, d in stage.feed(p, res[p]).items():
-            out.setdefault(q, []).append(d['quat'])
-    for q, d in stage.finish().items():
-        out.setdefault(q, []).append(d['quat'])
+    out = _through_stage(stage, res)
     notes = stage.notes()
     failed = [n for n in notes if 'the joint axes not estimated from' in n]
     assert len(failed) == 1 and failed[0].startswith(
@@ -559,12 +566,7 @@ def test_a_pendulum_without_axes_warns_per_span_and_never_publishes_nan(mode):
         r.update(stamp=np.round((100.0 + t) * 1e9).astype(np.int64), gyro=g, accel=a, mag=m, dt=np.full(len(t), 0.01))
         res[p] = r
     stage = cs.OfflineConstraints(['/a:/b:hinge'], ['/a', '/b'], mode)
-    out = {}
-    for p in ('/a', '/b'):
-        for q, d in stage.feed(p, res[p]).items():
-            out.setdefault(q, []).append(d['quat'])
-    for q, d in stage.finish().items():
-        out.setdefault(q, []).append(d['quat'])
+    out = _through_stage(stage, res)
     qa, qb = (np.concatenate(out[p]) for p in ('/a', '/b'))
     assert len(qb) == len(t) and np.all(np.isfinite(qa)) and np.all(np.isfinite(qb))
     notes = stage.notes()

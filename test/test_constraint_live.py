@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from wimu_ros.bag import writer as wr
-from wimu_ros.bag.processor import ProcessOptions, process
+from wimu_ros.bag.processor import ESTIMATED_AXES_HOLD, ProcessOptions, process
 from wimu_ros.bag.reader import BagReader
 from wimu_ros.core import twoseg as sc
 
@@ -67,7 +67,8 @@ def test_live_elbow_constraint_equals_offline(tmp_path, ros_env, case):
     src = tmp_path / 'in.bag'
     write_chain_bag(src, ch, prefixes=(UA, FA))
     rec_path = tmp_path / 'live.bag'
-    extra = ['constraint_hold:=60.0'] if hold else ['constraint_hold:=600.0'] if case == 'estimated_axes' else []
+    extra = (['constraint_hold:=60.0'] if hold else [f'constraint_hold:={ESTIMATED_AXES_HOLD}']
+             if case == 'estimated_axes' else [])  # (wimu process's default hold with axes to estimate)
     elbow = ['constraints:=["/wimu/upper_arm:/wimu/forearm:elbow"]' if case == 'estimated_axes'
              else 'constraint:=elbow']
     joint = ['method:=fused', 'max_skew:=0.001'] + (['reference_window:=[0.5, 2.5]'] if hold else [])

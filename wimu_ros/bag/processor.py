@@ -469,10 +469,16 @@ class JointMerger:
 
 
 OFFLINE_HOLD = 600.0
-"""s: the start hold of ``wimu process`` with a constraint and a reference window, or with a
-hinge or elbow constraint whose axes are estimated from the data (offline the delay costs
-nothing: the start comes out once the axes and the heading are known, turned by the
-heading estimated about each sample, instead of in the child's own 6D heading)."""
+"""s: the start hold of ``wimu process`` with a constraint and a reference window (offline
+the delay costs nothing)."""
+_DEFAULTS = core_constraint.Settings()
+ESTIMATED_AXES_HOLD = _DEFAULTS.axis_time + _DEFAULTS.axis_delay + 3.0
+"""s: the start hold of ``wimu process`` with a hinge or elbow constraint whose axes are
+estimated from the data (no reference window): the start comes out once the axes and the
+heading are known, each sample turned by the heading estimated about it, instead of in the
+child's own 6D heading; the first span's axes, their delay and 3 s (the pairs collected meanwhile
+establish the heading at once, ``JointEstimator._backfill``), so that where the first span gives
+no axes the samples held stay few and bounded (memory flat in the bag length)."""
 
 
 def _constraint_stage(opts: ProcessOptions, tracks: dict[str, SensorTrack]
@@ -487,7 +493,8 @@ def _constraint_stage(opts: ProcessOptions, tracks: dict[str, SensorTrack]
     method = next(iter(tracks.values())).method  # the same fused settings for every sensor
     estimated = any(sp.kind in core_constraint.AXIS_KINDS and sp.axis_a is None
                     for sp in map(core_constraint.parse_spec, specs))
-    hold = opts.constraint_hold or (OFFLINE_HOLD if opts.capture_window is not None or estimated else 0.0)
+    hold = opts.constraint_hold or (OFFLINE_HOLD if opts.capture_window is not None
+                                    else ESTIMATED_AXES_HOLD if estimated else 0.0)
     stage = core_constraint.OfflineConstraints(specs, list(tracks), opts.constraint_mode,
                                                opts.rate_hz or FALLBACK_HZ, opts.smooth,
                                                core_constraint.Settings(startup_hold=float(hold)),
