@@ -283,15 +283,7 @@ class SensorTrack:
         for g in mag_groups:
             mags['stamp'][g.index] = cdr_fast.stamps_of(g.rec)
             mags['magnetic_field'][g.index] = cdr_fast.vec3_of(g.rec, 'magnetic_field')
-        # non-finite samples dropped, units judged (core.units.SampleCheck, as the node)
-        keep_imu = self.check.imu_rows(imus['stamp'], imus['linear_acceleration'], imus['angular_velocity'],
-                                       imus['angular_velocity_covariance'][:, 0] != -1.0,
-                                       imus['linear_acceleration_covariance'][:, 0] != -1.0)
-        keep_mag = self.check.mag_rows(mags['stamp'], mags['magnetic_field'])
-        if not (keep_imu.all() and keep_mag.all()):
-            keep = np.empty(len(kinds), bool)
-            keep[~kinds], keep[kinds] = keep_imu, keep_mag
-            kinds, imus, mags = kinds[keep], imus[keep_imu], mags[keep_mag]
+        kinds, imus, mags = self._checked(kinds, imus, mags)
         if self.clocks is not None:  # the pairs' stamps downstream; pairing and dt on the sensor's own
             imus['shift'] = self.clocks.shift(self.source, imus['stamp'], imus['log_time'])
         self._pair(kinds, imus, mags)
@@ -319,8 +311,21 @@ class SensorTrack:
         mags = np.zeros(int(has_mag.sum()), MAG_ROW)
         mags['stamp'] = s.stamps[sel][has_mag]
         mags['magnetic_field'] = s.mag[sel][has_mag]
-        self._pair(kinds, imus, mags)
+        self._pair(*self._checked(kinds, imus, mags))
         return True
+
+    def _checked(self, kinds: np.ndarray, imus: np.ndarray, mags: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Non-finite samples dropped, units judged (core.units.SampleCheck, the node's rule)."""
+        keep_imu = self.check.imu_rows(imus['stamp'], imus['linear_acceleration'], imus['angular_velocity'],
+                                       imus['angular_velocity_covariance'][:, 0] != -1.0,
+                                       imus['linear_acceleration_covariance'][:, 0] != -1.0)
+        keep_mag = self.check.mag_rows(mags['stamp'], mags['magnetic_field'])
+        if keep_imu.all() and keep_mag.all():
+            return kinds, imus, mags
+        keep = np.empty(len(kinds), bool)
+        keep[~kinds], keep[kinds] = keep_imu, keep_mag
+        return kinds[keep], imus[keep_imu], mags[keep_mag]
 
     def _pair(self, kinds: np.ndarray, imus: np.ndarray, mags: np.ndarray) -> None:
         """Messages (``kinds``: mag True, in order) into the pairer; the pairs' stamps to the rate."""
