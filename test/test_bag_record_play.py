@@ -248,14 +248,16 @@ def test_play_waits_for_min_subscribers_a_late_recorder_included(tmp_path, ros_e
 def test_play_names_the_topics_short_of_min_subscribers_at_the_timeout(tmp_path, ros_env):
     """Two subscriptions awaited, one there: after --wait-for-subscribers the play starts
     anyway (exit 0, as at the timeout of one awaited subscriber) with one line naming each
-    topic short of them and its count, also with --quiet."""
+    topic short of them and its count, also with --quiet. The wait is 8 s, not less: a
+    participant that misses the other's first announcements finds it at Fast DDS's next
+    periodic one, 3 s later (one suite run saw 0 of 2 after a 3 s wait, at load 0.4)."""
     bag = tmp_path / 'p.bag'
     make_play_bag(bag)
     play, got = run_player_with_subscriber(ros_env, ['/a', '/b'], 27, [str(bag), '--min-subscribers', '2',
-                                                                       '--quiet'], wait=3)
+                                                                       '--quiet'], wait=8)
     stdout, stderr = play.communicate(timeout=60)
     assert play.returncode == 0, stderr
-    assert stderr.splitlines() == ['wimu play: 2 topic(s) short of 2 subscriber(s) after 3 s, starting anyway: '
+    assert stderr.splitlines() == ['wimu play: 2 topic(s) short of 2 subscriber(s) after 8 s, starting anyway: '
                                    '/a (1 of 2), /b (1 of 2)'], stderr
     assert parse_counts(stdout) == {'/a': 21, '/b': 6, 'total': 27}
     assert [p for _, p, _ in got['/a']] == list(range(21))
