@@ -96,3 +96,33 @@ def test_pad_little_endian_and_scale():
     d = PacketDecoder.from_config(cfg)
     (s,) = d.decode(pkt(0x20, struct.pack('<H2x3h', 258, -2, 4, 6) + struct.pack('>h', -3)))
     assert s.packet_number == 258 and s.accel.tolist() == [-1, 2, 3] and s.extra == {'temp': -3.0}
+
+
+@pytest.mark.parametrize('field, message', [
+    ({'name': 'packet_number', 'type': 'uint16', 'unknown': 65535},
+     r"types\[0x10\]\.fields\[0\] \('packet_number'\): a packet number cannot be unknown"),
+    ({'name': 'packet_number', 'type': 'float32'},
+     r"types\[0x10\]\.fields\[0\] \('packet_number'\): must be an integer type, got 'float32'"),
+])
+def test_a_packet_number_that_could_be_missing_is_refused_when_loaded(field, message):
+    # before: the layout loaded, and a packet holding 65535 (or a NaN float) raised TypeError /
+    # ValueError out of decode (DriverCore's read, every sensor of the link), not a LayoutError
+    cfg = {'types': {0x10: {'fields': [field, {'name': 'accel', 'type': 'uint16', 'count': 3}]}}}
+    with pytest.raises(LayoutError, match=message) as e:
+        PacketDecoder.from_config(cfg)
+    assert e.value.reason == 'bad_layout'
+
+
+def test_a_float_rssi_that_is_nan_decodes_as_unknown_alike_one_by_one_and_in_bulk():
+    cfg = {'types': {0x10: {'fields': [{'name': 'packet_number', 'type': 'uint16'},
+                                       {'name': 'rssi', 'type': 'float32'},
+                                       {'name': 'accel', 'type': 'uint16', 'count': 3}]}}}
+    d = PacketDecoder.from_config(cfg)
+    payloads = [struct.pack('>Hf3H', 7, float('nan'), 1, 2, 3), struct.pack('>Hf3H', 8, -61.0, 4, 5, 6),
+                struct.pack('>Hf3H', 9, float('inf'), 7, 8, 9)]
+    one = [d.decode(pkt(0x10, p))[0] for p in payloads]   # before: ValueError on NaN
+    assert [s.rssi for s in one] == [None, -61, None] and [s.packet_number for s in one] == [7, 8, 9]
+    lay = d.bulk_layout(pkt(0x10, payloads[0]))
+    if lay is not None:   # the bulk decode gives the same
+        got = d.decode_many(lay, payloads)
+        assert got['rssi'][1].tolist() == [False, True, False] and got['rssi'][0][1] == -61.0

@@ -18,7 +18,9 @@ A layout file maps AM types to packet layouts::
 Field keys: ``name``, ``type`` (int8, uint8, int16, uint16, int32, uint32,
 float32, or ``pad`` with ``size`` bytes), ``count`` (1 or 3), ``byte_order``
 (big | little), ``scale`` (counts = stored value * scale), ``unknown`` (a
-stored value meaning "not measured": decoded as None). The names
+stored value meaning "not measured": decoded as None, as a float field's NaN or
+inf is; ``FieldSpec.counts``). ``packet_number`` is an integer type without
+``unknown``: every packet is counted and stamped by it. The names
 ``packet_number``, ``rssi``, ``accel``, ``mag``, ``gyro`` fill the RawSample
 fields; any other scalar goes to ``RawSample.extra``. A layout compiles to a
 numpy structured dtype whose size must equal the payload length.
@@ -65,9 +67,30 @@ class FieldSpec:
     scale: float = 1.0
     unknown: float | None = None
 
-    @property
+    @cached_property
     def is_pad(self) -> bool:
         return self.dtype.startswith('V')
+
+    @cached_property
+    def is_float(self) -> bool:
+        return self.dtype.lstrip('<>')[0] == 'f'
+
+    @cached_property
+    def always_known(self) -> bool:
+        """A vector, or an integer scalar without ``unknown``: ``counts`` never says unknown."""
+        return self.count > 1 or (self.unknown is None and not self.is_float)
+
+    def counts(self, stored):
+        """The one rule of a field's numbers: (counts, known) of its stored values, one
+        record's (a numpy scalar or (3,) array) or many records' ((n,) or (n, 3) arrays):
+        counts = stored value * scale as float64; known False where a scalar's stored value
+        is its ``unknown`` or, in a float field, no finite number (NaN, inf); a vector is
+        always known (True for all)."""
+        values = (stored.astype(float) if isinstance(stored, np.ndarray) else float(stored)) * self.scale
+        if self.always_known:
+            return values, True
+        known = True if self.unknown is None else stored != self.unknown
+        return values, (known & np.isfinite(values)) if self.is_float else known
 
 
 @dataclass(frozen=True)
@@ -134,6 +157,11 @@ def _compile_field(raw: Any, where: str, order: str) -> FieldSpec:
     unknown = raw.get('unknown')
     if unknown is not None and not isinstance(unknown, (int, float)):
         raise LayoutError(f'{where}: unknown must be a number, got {unknown!r}')
+    if name == 'packet_number':  # every packet is counted and stamped by its number
+        if unknown is not None:
+            raise LayoutError(f'{where}: a packet number cannot be unknown (no unknown key)')
+        if typ == 'float32':
+            raise LayoutError(f'{where}: must be an integer type, got {typ!r}')
     dt = TYPES[typ] if typ.endswith('8') else ORDERS[bo] + TYPES[typ]
     return FieldSpec(name, dt, count, float(scale), unknown)
 
@@ -224,8 +252,7 @@ class PacketDecoder:
     def __init__(self, layouts: dict[int, Layout], source: str = '<dict>'):
         self.layouts = dict(layouts)
         self.source = source
-        self._bulk = {am: lay for am, lay in self.layouts.items()   # decode_many's: one sample, a number always
-                      if not lay.sample_fields and all(f.unknown is None for f in lay.fields if f.name == 'packet_number')}
+        self._bulk = {am: lay for am, lay in self.layouts.items() if not lay.sample_fields}   # decode_many's: one sample
 
     @classmethod
     def from_config(cls, config: str | Path | dict | None = None) -> 'PacketDecoder':
@@ -319,22 +346,17 @@ class PacketDecoder:
 
 
 def _values(rec, fields: tuple[FieldSpec, ...], many: bool = False) -> dict:
-    """A record's fields as counts (stored value * scale; the ``unknown`` value: None). ``many``:
-    ``rec`` is an array of records, each field (values, known) with the same numbers."""
+    """A record's fields as counts (``FieldSpec.counts``: ``None`` where not known). ``many``:
+    ``rec`` is an array of records (n,), each field (values, known (n,)) by the same rule."""
     out: dict = {}
     for f in fields:
         if f.is_pad:
             continue
-        raw = rec[f.name]
+        values, known = f.counts(rec[f.name])
         if many:
-            known = raw != f.unknown if f.count == 1 and f.unknown is not None else np.ones(len(rec), bool)
-            out[f.name] = (np.asarray(raw, dtype=float) * f.scale, known)
-        elif f.count > 1:
-            out[f.name] = np.asarray(raw, dtype=float) * f.scale
-        elif f.unknown is not None and raw == f.unknown:
-            out[f.name] = None
+            out[f.name] = (values, np.broadcast_to(known, len(rec)))
         else:
-            out[f.name] = float(raw) * f.scale
+            out[f.name] = values if known else None
     return out
 
 
