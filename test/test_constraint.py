@@ -512,24 +512,67 @@ def _through_stage(stage: cs.OfflineConstraints, res: dict) -> dict[str, list]:
     return out
 
 
-def test_axes_from_too_little_motion_are_reported_with_their_span_and_retried():
-    """Axes omitted, the chain still for its first 24 s: the first 20 s give no axes (a warning
-    naming that span of the recording), the next span does; never NaN."""
-    ch = sc.make_chain('elbow', duration=50.0, seed=3, still=(0.0, 24.0))
+def _stage_batches(ch: sc.TwoSegmentData, mag: bool = False) -> dict[str, dict]:
+    """Both sensors of a chain as ``wimu process`` batches (VQF 6D, or 9D with ``mag``), stamped from 100 s."""
     res = {}
     for p, g, a, m in (('/a', ch.gyr_a, ch.acc_a, ch.mag_a), ('/b', ch.gyr_b, ch.acc_b, ch.mag_b)):
-        r = FusedMethod(preset='default').batch(a, None, g, 0.01)
+        r = FusedMethod(preset='default').batch(a, m if mag else None, g, 1.0 / ch.rate_hz)
         r.update(stamp=np.round((100.0 + ch.t) * 1e9).astype(np.int64), gyro=g, accel=a, mag=m,
-                 dt=np.full(len(ch.t), 0.01))
+                 dt=np.full(len(ch.t), 1.0 / ch.rate_hz))
         res[p] = r
+    return res
+
+
+def test_axes_are_estimated_from_the_motion_after_a_still_start():
+    """Axes omitted, the chain still for its first 24 s (a start posture held): the axis data
+    starts at the first motion (AXIS_MOTION_RATE), so no span is refused and the axes come from
+    the 20 s of motion after it (before: '0.0-20.0 s: too little motion', the axes from the
+    next span's 10 s of motion); never NaN."""
+    ch = sc.make_chain('elbow', duration=50.0, seed=3, still=(0.0, 24.0))
     stage = cs.OfflineConstraints(['/a:/b:elbow'], ['/a', '/b'])
-    out = _through_stage(stage, res)
+    out = _through_stage(stage, _stage_batches(ch))
     notes = stage.notes()
-    failed = [n for n in notes if 'the joint axes not estimated from' in n]
-    assert len(failed) == 1 and failed[0].startswith(
-        'warning: constraint /a:/b:elbow: the joint axes not estimated from 0.0-20.0 s: too little motion'), notes
+    assert not [n for n in notes if 'the joint axes not estimated from' in n], notes
+    j = stage.corrector.joints['/b']
+    moving = ch.t[np.flatnonzero(np.maximum(np.linalg.norm(ch.gyr_a, axis=1), np.linalg.norm(ch.gyr_b, axis=1))
+                                 >= cs.AXIS_MOTION_RATE)[0]]
+    assert abs(j.first_motion - (100.0 + moving)) < 0.02 and 22.5 < moving < 24.0, (j.first_motion, moving)
     assert any(n.startswith('constraint /a:/b:elbow: axes estimated') for n in notes), notes
+    for got, true in ((j.axis_a, ch.axis_a), (j.axis_b, ch.axis_b)):
+        assert math.degrees(math.acos(min(1.0, abs(float(np.dot(got, true)))))) < 2.0, (got, true)
     assert all(np.all(np.isfinite(np.concatenate(v))) for v in out.values())
+
+
+def test_a_start_posture_held_longer_than_the_hold_waits_for_the_axes():
+    """A hinge whose recording starts with 30 s of rest, the axes omitted, held as ``wimu process``
+    holds such a start (25 s, ESTIMATED_AXES_HOLD): the hold counts from the first motion, so
+    the rest and the motion come out once the axes (from 30-50 s) and the heading are known,
+    each sample turned by the heading estimated about it. RMSE of B relative to A after 10 s:
+    0.1-0.2 deg (before: the hold ran out at 25 s, the child in its own 6D heading until the
+    axes of a second span: 12 deg on the benchmark's recording)."""
+    ch = sc.make_chain('hinge', duration=70.0, seed=5, axis_a=(0.2, 0.9, 0.3), axis_b=(-0.4, 0.8, 0.1),
+                       still=(0.0, 30.0))
+    stage = cs.OfflineConstraints(['/a:/b:hinge'], ['/a', '/b'], settings=cs.Settings(startup_hold=25.0))
+    out = _through_stage(stage, _stage_batches(ch))
+    qa, qb = (np.concatenate(out[p]) for p in ('/a', '/b'))
+    assert len(qa) == len(qb) == len(ch.t) and np.all(np.isfinite(qb))
+    e = sc.relative_error_deg(ch.R_a, ch.R_b, qa, qb)
+    assert float(np.sqrt(np.mean(e[SKIP:] ** 2))) < 1.0, float(np.sqrt(np.mean(e[SKIP:] ** 2)))
+    assert float(np.max(e[SKIP:3000])) < 2.0  # the rest too (a hinge's heading is seen at rest)
+    note = stage.corrector.hold_note
+    assert 'established' in note and 49.0 < float(note.split('(')[1].split(' s)')[0]) < 56.0, note
+
+
+def test_a_recording_that_never_moves_is_held_at_most_rest_hold_more():
+    """Axes omitted and no motion at all for 100 s: the hold (25 s) ends REST_HOLD s later than it
+    would have, not at the end; nothing NaN, the child in its own 6D heading (no axes)."""
+    ch = sc.make_chain('hinge', duration=100.0, seed=5, still=(0.0, 200.0))
+    stage = cs.OfflineConstraints(['/a:/b:hinge'], ['/a', '/b'], settings=cs.Settings(startup_hold=25.0))
+    out = _through_stage(stage, _stage_batches(ch))
+    assert all(np.all(np.isfinite(np.concatenate(v))) for v in out.values())
+    note = stage.corrector.hold_note
+    held = float(note.split('(')[1].split(' s)')[0])
+    assert 'without every joint established' in note and abs(held - (25.0 + cs.REST_HOLD)) < 0.05, note
 
 
 def _pendulum(duration: float = 50.0, rate: float = 100.0) -> tuple:

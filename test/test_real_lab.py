@@ -336,3 +336,19 @@ def test_calibrate_axes_reads_imu_data_too(chain, tmp_path):
         assert r.returncode == 0, r.stderr
         lines.append(r.stdout)
     assert lines[0] == lines[1] and 'hinge axes of a -> b' in lines[0]
+
+
+def test_combined_mode_without_any_magnetometer_topic_says_so(chain, tmp_path):
+    """6D IMUs (no imu/mag topic at all) with ``--constraint-mode combined``: one warning naming
+    the option and the sensors (before: nothing said), and the constraint alone gives the
+    orientations, bit for bit those of magfree; right against the truth."""
+    write_lab_bag(tmp_path / 'in.bag', chain, mag=False)
+    free = process(tmp_path / 'in.bag', tmp_path / 'free.bag')
+    both = process(tmp_path / 'in.bag', tmp_path / 'both.bag', '--constraint-mode', 'combined')
+    warn = [ln for ln in both.stderr.splitlines() if 'warning' in ln]
+    assert warn == [f'wimu process: warning: --constraint-mode combined: no imu/mag topic for {PA}, {PB}: '
+                    "their joints' heading from the constraint alone, as magfree"], both.stderr
+    assert not [ln for ln in free.stderr.splitlines() if 'warning' in ln], free.stderr
+    for p in (PA, PB):
+        assert np.array_equal(outputs(tmp_path / 'both.bag', p)[1], outputs(tmp_path / 'free.bag', p)[1])
+    assert rmse_after(chain, tmp_path / 'both.bag') < 2.0

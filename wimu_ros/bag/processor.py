@@ -619,6 +619,11 @@ def _process(inp: str | Path, out: Path, tmp: Path, opts: ProcessOptions | None,
                 named[name].calibration = c
                 report.notes.append(f'{named[name].prefix or "/"}: SI calibration ({c.date}) applied')
         constraints = _constraint_stage(opts, tracks)
+        if constraints is not None and opts.constraint_mode == 'combined':
+            no_mag = [p or "/" for p in sorted(constraints.prefixes) if rd.prefix_topic(p, rd.MAG) not in bag.topics]
+            if no_mag:  # (6D IMUs: nothing to combine with; said, not refused)
+                report.warnings.append(f'--constraint-mode combined: no {rd.MAG} topic for {", ".join(no_mag)}: '
+                                       'their joints\' heading from the constraint alone, as magfree')
         by_name = {t.name: t for t in tracks.values()}
         chain = opts.chain_model()
         sensors = chain.sensors

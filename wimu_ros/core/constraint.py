@@ -454,6 +454,15 @@ class _MagCheck:
         return self.dev[0] <= self.norm_tol and self.dev[1] <= self.dip_tol
 
 
+AXIS_MOTION_RATE = 0.3
+"""rad/s (17 deg/s): the joint-axis data starts at the first pair in which either sensor's gyro
+reads more than this (a large bias, 5 deg/s per axis, is 0.15); the pairs before it, a start
+posture held still, are not estimated from (a rest gives no axes: 30 s of it left the first
+span refused and the axes 44 s late), only turned by the heading once the axes are known."""
+REST_HOLD = 60.0
+"""s: the start hold's time (``Settings.startup_hold``) counts from the first motion of a joint whose
+axes are still to be estimated, but from at most this long after the first sample (a recording
+that never moves is not held whole)."""
 HINGE_SIGN_AGREEMENT = 0.5
 """An estimated hinge's B axis is flipped only where its world vertical part runs against A's by
 more than this correlation (-1: opposite, 1: the same)."""
@@ -522,6 +531,12 @@ class JointEstimator:
         self._low_start: Optional[float] = None
         self.good: deque = deque()  # recent good estimates (t, delta, confidence, source)
         self._calib: list = []
+        self._rest = 0
+        """rows at the start of ``_calib`` collected before its span's first motion (not estimated from)."""
+        self._moving_from: Optional[float] = None
+        """stamp of the first pair of the span being collected with motion (``AXIS_MOTION_RATE``)."""
+        self.first_motion: Optional[float] = None
+        """stamp of the first pair with motion the axis data saw (the start hold counts from it)."""
         self._backlog: list = []
         """the rows of the axis estimate running and those collected since (``_backfill``)."""
         self.no_gyro = ''
@@ -562,11 +577,20 @@ class JointEstimator:
         if raw is None:
             return
         self._calib.append((t,) + raw)
-        if self._calib[-1][0] - self._calib[0][0] < self.s.axis_time:
+        if self._moving_from is None:
+            if max(math.hypot(*raw[0]), math.hypot(*raw[1])) < AXIS_MOTION_RATE:  # at rest: no axes from it
+                if t - self._calib[0][0] > 2.0 * self.s.axis_time:  # (the last axis_time s of it kept)
+                    self._calib = [r for r in self._calib if t - r[0] <= self.s.axis_time]
+                return
+            self._moving_from = t
+            self._rest = len(self._calib) - 1
+            if self.first_motion is None:
+                self.first_motion = t
+        if t - self._moving_from < self.s.axis_time:
             return
-        rows = self._calib
-        self._calib = []
-        self._backlog = list(rows)
+        self._backlog = self._calib  # the rest before the motion too: turned once the axes are known
+        rows = self._calib[self._rest:]
+        self._calib, self._rest, self._moving_from = [], 0, None
         self._axes_due = rows[-1][0] + self.s.axis_delay
         self._axes_span = (rows[0][0], rows[-1][0])
         if self.executor is not None:
@@ -642,7 +666,7 @@ class JointEstimator:
         self.n_run = 0
         if self.n_good:
             self.delta, self.rate, self.t_ref = self.offset_at(t), 0.0, t
-        self._calib = []
+        self._calib, self._rest, self._moving_from = [], 0, None
         self._backlog = []  # (rows before the gap: in the 6D frames of before)
         self.restarts.append((t_gone, t))
         self._quick = True
@@ -1015,7 +1039,7 @@ class ChainCorrector:
             return []
         last = self._held[-1][0].stamp
         ready = all(j.established(self.s.startup) for j in self.joints.values())
-        timed_out = last - self._first_stamp >= self.s.startup_hold
+        timed_out = last - self._hold_from() >= self.s.startup_hold
         if not (ready or timed_out or end):
             return []
         self.holding = False
@@ -1038,6 +1062,18 @@ class ChainCorrector:
             released.append(r)
         self._held = []
         return released
+
+    def _hold_from(self) -> float:
+        """The stamp the start hold's time counts from: the first sample's, or a later one while a
+        joint's axes are still to be estimated and it has not moved yet (its axis data starts at
+        the first motion; a start posture held longer than the hold was released before the axes,
+        in the child's own 6D heading), at most ``REST_HOLD`` s after the first sample."""
+        start = self._first_stamp
+        for j in self.joints.values():
+            if not j.has_axes:
+                moved = self._first_stamp + REST_HOLD if j.first_motion is None else j.first_motion
+                start = max(start, min(moved, self._first_stamp + REST_HOLD))
+        return start
 
     def _one(self, e: tuple) -> Released:
         stamp, _, q6, q9, vd, mag, ok, payload, raw = e
