@@ -597,10 +597,10 @@ def _pendulum(duration: float = 50.0, rate: float = 100.0) -> tuple:
 
 
 @pytest.mark.parametrize('mode', ['magfree', 'combined'])
-def test_a_pendulum_without_axes_warns_per_span_and_never_publishes_nan(mode):
+def test_a_pendulum_without_axes_warns_once_with_a_summary_and_never_publishes_nan(mode):
     """A pendulum with the axes omitted: its frame A hardly turns, so the hinge axis in A is not
     observable (any axis in A's horizontal plane fits with another heading: excitation 0.06-0.08
-    < 0.25); every 20 s span is refused with its own span named, the child keeps its own 6D
+    < 0.25); every 20 s span is refused: the first named, then one summary of both, the child keeps its own 6D
     heading (magfree; never NaN), and ``combined`` falls back to the clean field's heading."""
     t, R_a, R_b, sig = _pendulum()
     res = {}
@@ -613,9 +613,13 @@ def test_a_pendulum_without_axes_warns_per_span_and_never_publishes_nan(mode):
     qa, qb = (np.concatenate(out[p]) for p in ('/a', '/b'))
     assert len(qb) == len(t) and np.all(np.isfinite(qa)) and np.all(np.isfinite(qb))
     notes = stage.notes()
-    spans = [n for n in notes if 'the joint axes not estimated from' in n]
-    assert [n.split(' from ')[1].split(':')[0] for n in spans] == ['0.0-20.0 s', '22.0-42.0 s'], notes
-    assert 'too little motion between 22.0 and 42.0 s (excitation 0.0' in spans[1], spans
+    spans = [n for n in notes if 'the joint axes' in n]  # the first span, then all in one summary
+    assert len(spans) == 2 and spans[0].startswith(
+        'warning: constraint /a:/b:hinge: the joint axes not estimated from 0.0-20.0 s: too little motion '
+        'between 0.0 and 20.0 s (excitation 0.0'), notes
+    assert spans[1].startswith('warning: constraint /a:/b:hinge: the joint axes refused for 2 spans, 0.0-42.0 s: '
+                               'too little motion: move both segments about different axes (2 spans, excitation 0.0')
+    assert spans[1].endswith(' < 0.25); none estimated by the end'), spans
     e = sc.relative_error_deg(R_a, R_b, qa, qb)[1000:]
     if mode == 'magfree':
         np.testing.assert_array_equal(qb, res['/b']['quat6d'])

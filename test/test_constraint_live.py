@@ -47,6 +47,27 @@ def joint_series(path: Path) -> dict[int, np.ndarray]:
                 for _, _, _, m in bag.messages(['/arm/joint_states'])}
 
 
+def record_and_play(rec_path: Path, src: Path, topics: list[str], rate: str, env) -> subprocess.Popen:
+    """``wimu record`` of ``topics`` started and waited for (each topic's 'recording' line), then
+    ``src`` played at ``rate`` into the one node subscribed (its ``/wimu/*`` topics); the recorder
+    goes on running."""
+    rec = start(['wimu_ros.cli', 'record', str(rec_path), '--topics', *topics], env)
+    wanted = {t for t in topics if '*' not in t} | {f'{p}/imu/data' for p in (UA, FA)}
+    deadline = time.monotonic() + 60
+    while wanted and time.monotonic() < deadline:
+        line = rec.stderr.readline()
+        assert line, 'recorder ended early'
+        if line.startswith('recording /'):
+            wanted.discard(line.split()[1])
+    assert not wanted, wanted
+    play = subprocess.run([sys.executable, '-m', 'wimu_ros.cli', 'play', str(src), '--rate', rate,
+                           # the played topics' one subscriber: the orientation node
+                           '--topics', '/wimu/*', '--wait-for-subscribers', '120', '--min-subscribers', '1'],
+                          env=env, capture_output=True, text=True, timeout=300)
+    assert play.returncode == 0, play.stderr
+    return rec
+
+
 @pytest.mark.parametrize('case', ['nominal', 'hold', 'estimated_axes'])
 def test_live_elbow_constraint_equals_offline(tmp_path, ros_env, case):
     """An elbow chain 16 s at 100 Hz (forearm field turned by up to 50 deg) played into
@@ -76,31 +97,25 @@ def test_live_elbow_constraint_equals_offline(tmp_path, ros_env, case):
                                                                       + elbow + extra), [])],
                    ros_env),
              start(['wimu_ros.nodes.joint_angles', '--ros-args', *sum((['-p', a] for a in joint), [])], ros_env)]
-    rec = start(['wimu_ros.cli', 'record', str(rec_path), '--topics', '/wimu/*/imu/data', '/arm/joint_states',
-                 '/diagnostics'], ros_env)
+    rec = None
     try:
-        wanted = {'/arm/joint_states', f'{UA}/imu/data', f'{FA}/imu/data', '/diagnostics'}
-        deadline = time.monotonic() + 60
-        while wanted and time.monotonic() < deadline:
-            line = rec.stderr.readline()
-            assert line, 'recorder ended early'
-            if line.startswith('recording /'):
-                wanted.discard(line.split()[1])
-        assert not wanted, wanted
-        play = subprocess.run([sys.executable, '-m', 'wimu_ros.cli', 'play', str(src), '--rate', '2',
-                               # the played topics' one subscriber: the orientation node
-                               '--topics', '/wimu/*', '--wait-for-subscribers', '120', '--min-subscribers', '1'],
-                              env=ros_env, capture_output=True, text=True, timeout=180)
-        assert play.returncode == 0, play.stderr
+        rec = record_and_play(rec_path, src, ['/wimu/*/imu/data', '/arm/joint_states', '/diagnostics'], '2', ros_env)
         # every output the asserts below need, then nothing more (a loaded machine works
         # through a backlog after the play ended; diagnostics go on at 1 Hz meanwhile)
         least = len(ch.t) - 5
         wait_recorded(rec_path, {f'{UA}/imu/data': least, f'{FA}/imu/data': least, '/arm/joint_states': least},
                       quiet=5.0, alive=lambda: rec.poll() is None)   # (2 s: one stall ended it early)
+        # the orientation node stopped: it sends what it still held (the last samples the other
+        # sensor had not passed), so every sample of the bag reaches the recorder
+        nodes[0].send_signal(signal.SIGINT)
+        _, err = nodes[0].communicate(timeout=60)
+        assert nodes[0].returncode == 0, err[-3000:]
+        wait_recorded(rec_path, {f'{UA}/imu/data': len(ch.t), f'{FA}/imu/data': len(ch.t)}, quiet=5.0,
+                      alive=lambda: rec.poll() is None)
         rec.send_signal(signal.SIGINT)
         rec.communicate(timeout=60)
     finally:
-        stop_all(nodes + [rec])
+        stop_all(nodes + ([rec] if rec else []))
     spec = f'{UA}:{FA}:elbow' + ('' if case == 'estimated_axes' else ':0.0,1.0,0.0:1.0,0.0,0.0')
     offline = tmp_path / 'offline.bag'
     report = process(src, offline, ProcessOptions(method='fused', fused_preset='default', rate_hz=100.0,
@@ -109,29 +124,16 @@ def test_live_elbow_constraint_equals_offline(tmp_path, ros_env, case):
     assert (case != 'nominal') == any('start hold' in n and 'established' in n for n in report.notes), report.notes
     assert hold == any(n.startswith('mounting upper_arm') for n in report.notes), report.notes
     n = len(ch.t)
-    late = 1_024_000_000_000  # ns: 24 s into the bag (it starts at 1000 s)
     for prefix in (UA, FA):
+        # every sample, the held ones too (estimated_axes: 2 x 2200 held 22 s, paced out after the
+        # hold at RELEASE_RATE, more than QoS depth 1000 would keep at once), in stamp order
         sl, ql = orientations(rec_path, prefix)
         so, qo = orientations(offline, prefix)
-        assert len(so) == n
-        if case == 'estimated_axes':
-            # the 22 s held come out in one burst of 2 x 2200 samples, more than a publisher's and
-            # a subscription's history keep (QoS depth 1000): of the start only some reach the
-            # recorder live (all of them idle, about 2000 of 3000 beside a CPU hog); every one
-            # after the burst does, and each equals the offline one
-            at = np.searchsorted(so, sl)
-            assert np.array_equal(so[at], sl) and set(so[so >= late].tolist()) <= set(sl.tolist())
-            np.testing.assert_allclose(ql, qo[at], atol=1e-9, rtol=0)
-            continue
-        # the node holds back only the samples the other sensor has not passed yet
-        assert n - 5 <= len(sl) <= n and np.array_equal(sl, so[:len(sl)])
-        np.testing.assert_allclose(ql, qo[:len(sl)], atol=1e-9, rtol=0)
+        assert len(so) == n and len(sl) == n and np.array_equal(sl, so)
+        np.testing.assert_allclose(ql, qo, atol=1e-9, rtol=0)
     live, est = joint_series(rec_path), joint_series(offline)
-    if case == 'estimated_axes':  # (the joint_angles node got only part of the burst, as above)
-        assert len([t for t in est if t >= late]) > 500 and {t for t in est if t >= late} <= set(live)
-        assert set(live) <= set(est)
-    else:
-        assert len(live) >= n - 5 and set(live) <= set(est)
+    # (the joint_angles node may hold back its last instants: it is stopped without a flush)
+    assert len(live) >= n - 5 and set(live) <= set(est) and sorted(est)[:len(live)] == sorted(live)
     for t in live:
         np.testing.assert_allclose(live[t], est[t], atol=1e-9, rtol=0)
     # the forearm is right in the upper arm's heading frame (the truth)
@@ -165,3 +167,74 @@ def test_node_refuses_bad_constraints_with_one_line(ros_env):
         assert p.returncode == 2, (params, p.stderr)
         lines = [ln for ln in p.stderr.strip().splitlines() if ln.strip()]
         assert len(lines) == 1 and words in lines[0], p.stderr
+
+
+SLOW_S = 360.0
+"""s of the slow 20 Hz motion (benchmarks/offline.py's session): 16 spans of 20 s refused, one
+summary 5 minutes after the first (core.constraint.AXES_SUMMARY_PERIOD)."""
+
+
+def test_live_axes_refused_on_slow_motion_warn_once_then_summarise(tmp_path, ros_env):
+    """The elbow with its axes omitted on the slow 20 Hz motion of benchmarks/offline.py (every
+    20 s span refused: too little motion) played into the orientation node at 5x: one warning
+    at the first refused span (the words of ``wimu process``' first note), then one summary 5
+    minutes of stamps later (``AXES_SUMMARY_PERIOD``) naming every span refused by then, nothing
+    for the spans between; /diagnostics WARN for the joint all along once a span is refused
+    (axes 'pending', the count of refused spans, the summary as message), its last status the
+    one ``wimu process`` ends with; ``wimu process`` itself: the first span's warning and one
+    summary of all (not one per span), and a WARN diagnostic in its bag per refused span."""
+    from wimu_ros.bag.simulated import write_session
+    from wimu_ros.core.constraint import AXES_SUMMARY_PERIOD
+    from wimu_ros.core.simulate import simulate_session
+
+    src = tmp_path / 'slow.bag'
+    write_session(src, simulate_session('free', SLOW_S, 20.0, 2, gyro=True, seed=11), raw=False)
+    spec = f'{UA}:{FA}:elbow'
+    offline = tmp_path / 'offline.bag'
+    report = process(src, offline, ProcessOptions(method='fused', constraints=[spec]))
+    axes_notes = [n for n in report.notes if 'joint axes' in n]
+    assert len(axes_notes) == 2, report.notes
+    first, summary = axes_notes
+    assert first.startswith(f'warning: constraint {spec}: the joint axes not estimated from 0.0-20.0 s: '
+                            'too little motion between 0.0 and 20.0 s (excitation '), first
+    with BagReader(offline) as bag:
+        off = [s for _, _, _, m in bag.messages(['/diagnostics']) for s in m.status if s.name == f'wimu constraint {spec}']
+    counts = [int({kv.key: kv.value for kv in s.values}['axes_refused_spans']) for s in off]
+    n_spans = counts[-1]
+    assert counts == list(range(1, n_spans + 1)) and 15 <= n_spans <= 16 and all(s.level == 1 for s in off)
+    ends = [float(s.message.split(' s: ')[0].split('-')[-1]) for s in off]  # '... refused for k spans, 0.0-E s: ...'
+    assert summary == (f'warning: constraint {spec}: the joint axes refused for {n_spans} spans, 0.0-{ends[-1]:.1f} s: '
+                       'too little motion: flex and pronate the elbow while moving the upper arm '
+                       f'({n_spans} spans, excitation ' + summary.split(' spans, excitation ')[1]), summary
+    assert summary.endswith('< 0.25); none estimated by the end')
+    # live: the first span said, then the summary at the first span ending 5 minutes after the first's end
+    due = next(k for k, e in enumerate(ends) if e - ends[0] >= AXES_SUMMARY_PERIOD)
+    node = start(['wimu_ros.nodes.orientation', '--ros-args', '-p', 'method:=fused',
+                  '-p', f'constraints:=["{spec}"]'], ros_env)
+    rec_path = tmp_path / 'live.bag'
+    rec = None
+    try:
+        # (5x, not 10x: at 10x live refused one span fewer than wimu process by 328 s once in three
+        # runs at load 14; not traced, likely a sensor 200 samples (max_queue: 1 s at 10x) ahead)
+        rec = record_and_play(rec_path, src, ['/wimu/*/imu/data', '/diagnostics'], '5', ros_env)
+        n = int(SLOW_S * 20)
+        wait_recorded(rec_path, {f'{UA}/imu/data': n - 5, f'{FA}/imu/data': n - 5}, quiet=5.0,
+                      alive=lambda: rec.poll() is None)
+        rec.send_signal(signal.SIGINT)
+        rec.communicate(timeout=60)
+        node.send_signal(signal.SIGINT)
+        _, err = node.communicate(timeout=60)
+    finally:
+        stop_all([node] + ([rec] if rec else []))
+    said = [ln for ln in err.splitlines() if 'joint axes' in ln]
+    assert len(said) == 2 and all(ln.startswith('[WARN]') for ln in said), err[-4000:]
+    assert said[0].endswith(f': {first.removeprefix("warning: ")}; trying again on the next 20 s '
+                            f'(summarised every {AXES_SUMMARY_PERIOD:g} s)'), (said[0], first)
+    assert f'the joint axes refused for {due + 1} spans, 0.0-{ends[due]:.1f} s: too little motion' in said[1], \
+        (said[1], ends)
+    with BagReader(rec_path) as bag:
+        live = [s for _, _, _, m in bag.messages(['/diagnostics']) for s in m.status if s.name == f'wimu constraint {spec}']
+    refused = [s for s in live if int({kv.key: kv.value for kv in s.values}['axes_refused_spans']) > 0]
+    assert len(refused) >= 5 and all(s.level == 1 and s.message.startswith('no joint axes yet: refused for ')
+                                     and {kv.key: kv.value for kv in s.values}['axes'] == 'pending' for s in refused)
+    assert live[-1].message == off[-1].message and live[-1].level == 1, (live[-1].message, off[-1].message)

@@ -85,6 +85,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 from bisect import bisect_left
 from collections import deque
 from itertools import chain
@@ -490,6 +491,69 @@ class _Done:
         return self.value
 
 
+AXES_SUMMARY_PERIOD = 300.0
+"""s of stamps between the live node's summaries of the spans the joint axes were refused from
+(``AxesRefusals.due``): a recording whose motion never shows the axes (slow 20 Hz motion: every
+20 s span refused) then says so once at the first span and once every 5 minutes, not for each
+span (about 165 an hour)."""
+
+_SPAN = re.compile(r' between -?[0-9.]+ and -?[0-9.]+ s')
+_PARENS = re.compile(r'\s*\([^)]*\)')
+
+
+@dataclass
+class AxesRefusals:
+    """The spans of pairs a joint's axes could not be estimated from, summarised: the first one
+    as it was said, then per reason (the estimator's message without its span and numbers) how
+    many and their excitation's range; size bounded by the reasons, not the recording's length."""
+
+    count: int = 0
+    first: Optional[tuple] = None
+    """(t0, t1, message) of the first span refused."""
+    t_end: float = 0.0
+    """the last refused span's end (stamp s)."""
+    reasons: dict = field(default_factory=dict)
+    """reason -> [spans, smallest excitation, largest excitation] (excitation None: not measured)."""
+    said_at: Optional[float] = None
+    """stamp of the refusal the live node last summarised (``due``)."""
+
+    def add(self, t0: float, t1: float, message: str, excitation: Optional[float]) -> None:
+        self.count += 1
+        if self.first is None:
+            self.first = (t0, t1, message)
+        self.t_end = t1
+        reason = _PARENS.sub('', _SPAN.sub('', message.removeprefix('axes not estimated yet: '))).strip()
+        r = self.reasons.setdefault(reason, [0, None, None])
+        r[0] += 1
+        if excitation is not None and math.isfinite(excitation):
+            r[1] = excitation if r[1] is None else min(r[1], excitation)
+            r[2] = excitation if r[2] is None else max(r[2], excitation)
+
+    def first_line(self, origin: float) -> str:
+        """The first refused span, its span counted from ``origin`` (the data's first stamp)."""
+        a, b, msg = self.first
+        return (f'the joint axes not estimated from {max(0.0, a - origin):.1f}-{max(0.0, b - origin):.1f} s: '
+                f'{msg.removeprefix("axes not estimated yet: ")}')
+
+    def summary(self, origin: float) -> str:
+        """'refused for N spans, 0.0-140.0 s: REASON (N spans, excitation lo-hi < min)'."""
+        from .joint_axes import MIN_EXCITATION
+        parts = []
+        for reason, (n, lo, hi) in self.reasons.items():
+            exc = '' if lo is None else f', excitation {lo:.2f}-{hi:.2f} < {MIN_EXCITATION:g}'
+            parts.append(f'{reason} ({n} span{"s" if n != 1 else ""}{exc})')
+        return (f'refused for {self.count} span{"s" if self.count != 1 else ""}, '
+                f'{max(0.0, self.first[0] - origin):.1f}-{max(0.0, self.t_end - origin):.1f} s: ' + '; '.join(parts))
+
+    def due(self, t: float, period: float = AXES_SUMMARY_PERIOD) -> bool:
+        """Live: whether the refusal recorded at stamp t is to be summarised now (the first one,
+        then one at least ``period`` s of stamps after the last summarised); marks it said."""
+        if self.said_at is not None and t - self.said_at < period:
+            return False
+        self.said_at = t
+        return True
+
+
 _AXES = itemgetter(1, 2)
 """A window pair's (va, vb)."""
 
@@ -542,8 +606,8 @@ class JointEstimator:
         self.no_gyro = ''
         """prefix of a sensor of this joint whose latest sample had no gyroscope (live)."""
         self.axes_message = ''
-        self.axes_failed: list[tuple[float, float, str]] = []
-        """(t0, t1, message) of every span of pairs the joint axes could not be estimated from."""
+        self.refusals = AxesRefusals()
+        """The spans of pairs the joint axes could not be estimated from (summarised)."""
         self._axes_span = (0.0, 0.0)
         self.estimates: list[tuple[float, float, float]] = []
         """(t, delta, confidence) of every window estimate (for offline smoothing)."""
@@ -597,23 +661,28 @@ class JointEstimator:
             self._axes_job = self.executor.submit(self._axes_from, rows)
         else:
             self._axes_job = _Done(self._axes_from(rows))
-        self.axes_message = f'estimating the joint axes from {rows[-1][0] - rows[0][0]:.1f} s of motion'
+        if not self.refusals.count:  # (after a refusal the status goes on saying how it stands)
+            self.axes_message = f'estimating the joint axes from {rows[-1][0] - rows[0][0]:.1f} s of motion'
 
     def _take_axes(self) -> None:
         """The axis estimate's outcome (waiting for the worker if it is not done yet)."""
         job, self._axes_job = self._axes_job, None
         done = job.done()
         try:
-            ok, axis_a, axis_b, message = job.result()
+            ok, axis_a, axis_b, message, excitation = job.result()
         except Exception as exc:  # the worker was stopped (the node is shutting down)
-            ok, axis_a, axis_b, message = False, None, None, f'axis estimation failed: {exc!r}'
+            ok, axis_a, axis_b, message, excitation = False, None, None, f'axis estimation failed: {exc!r}', None
         backlog, self._backlog = self._backlog, []
         if ok:
             self.axis_a, self.axis_b = axis_a, axis_b
             self._backfill(backlog)
-        else:
-            self.axes_failed.append((*self._axes_span, message))
-        self.axes_message = message + ('' if done else ' (the chain waited for it)')
+            self.axes_message = message + ('' if done else ' (the chain waited for it)')
+            return
+        self.refusals.add(*self._axes_span, message, excitation)
+        # while no axes are known the status (diagnostics WARN) says how it stands
+        self.axes_message = ('no joint axes yet: '
+                             + self.refusals.summary(self._axes_span[0] if self.t_origin is None else self.t_origin)
+                             + '; the child keeps its own 6D heading')
 
     def _backfill(self, rows: list) -> None:
         """The pairs collected while the axes were not known (the estimate's and those since,
@@ -626,11 +695,11 @@ class JointEstimator:
         for r in rows:
             self._pair(r[0], r[5], r[6], None)
 
-    def _axes_from(self, rows: list) -> tuple[bool, Optional[tuple], Optional[tuple], str]:
-        """(ok, axis A, axis B, message) from the collected rows (pure: runs on a worker)."""
+    def _axes_from(self, rows: list) -> tuple[bool, Optional[tuple], Optional[tuple], str, Optional[float]]:
+        """(ok, axis A, axis B, message, excitation) from the collected rows (pure: runs on a worker)."""
         est = _axes_estimator(self.spec.kind)
         if est is None:
-            return False, None, None, 'axes not given and core.joint_axes is not available'
+            return False, None, None, 'axes not given and core.joint_axes is not available', None
         arr = [np.array([r[k] for r in rows], dtype=float) for k in range(1, 7)]
         # the rate of these samples from their stamps (core.rate); the configured one if they cannot tell
         rate = estimate_rate(np.array([r[0] for r in rows], dtype=float)) or self.rate_hz
@@ -638,7 +707,7 @@ class JointEstimator:
             res = est(arr[0], arr[1], arr[2], arr[3], rate, quat_a=arr[4], quat_b=arr[5],
                       t0=rows[0][0] - (rows[0][0] if self.t_origin is None else self.t_origin))
         except Exception as exc:  # the estimator refused this data: try the next span
-            return False, None, None, f'axis estimation failed: {exc}'
+            return False, None, None, f'axis estimation failed: {exc}', None
         if res.ok:
             ja, jb = np.asarray(res.axis_a, float), np.asarray(res.axis_b, float)
             if self.spec.kind == 'hinge':
@@ -651,8 +720,8 @@ class JointEstimator:
                     jb = -jb
             axis_a, axis_b = tuple(float(x) for x in ja), tuple(float(x) for x in jb)
             return True, axis_a, axis_b, (f'axes estimated: A {np.round(axis_a, 3).tolist()}, '
-                                          f'B {np.round(axis_b, 3).tolist()} (rms {res.rms_residual:.3g})')
-        return False, None, None, f'axes not estimated yet: {res.message}'
+                                          f'B {np.round(axis_b, 3).tolist()} (rms {res.rms_residual:.3g})'), None
+        return False, None, None, f'axes not estimated yet: {res.message}', float(res.excitation)
 
     def restart(self, t_gone: float, t: float) -> None:
         """A sensor of this joint came back after a dropout (``ChainCorrector``: a gap of more
@@ -963,6 +1032,8 @@ class ChainCorrector:
         """how the start hold ended (for ``wimu process`` notes and the node's log)."""
         self.hold_logged = False
         """the live node has logged ``hold_note``."""
+        self.axes_news: list[JointEstimator] = []
+        """joints whose axes were refused for a span or estimated since ``axes_lines`` last ran."""
 
     def root_of(self, p: str) -> str:
         while p in self.parent:
@@ -1102,9 +1173,11 @@ class ChainCorrector:
             md = wrap(vd - par[2]) if (ok and self._fields_agree(check.last, par[4])) else None
             rw = None if raw is None or par[3] is None else (par[3][0], raw[0], par[3][1], raw[1], par[0], q6)
             j = self.joints[p]
-            n_est = len(j.estimates)
+            n_est, n_ref, had = len(j.estimates), j.refusals.count, j.axis_a is not None
             j.add(stamp, par[0], q6, md, rw)
-            if self.log_diagnostics and len(j.estimates) != n_est:
+            if j.refusals.count != n_ref or (not had and j.axis_a is not None):
+                self.axes_news.append(j)  # (the live node says it: ``axes_lines``)
+            if self.log_diagnostics and (len(j.estimates) != n_est or j.refusals.count != n_ref):
                 self.diagnostics_log.append((stamp, diagnostics(self)))
         return Released(p, stamp, turn_z(q6, self.offset(p)), True, payload)
 
@@ -1697,14 +1770,16 @@ class OfflineConstraints:
                 out.append(f'warning: constraint {j.spec.describe()}: a sensor sent nothing between '
                            f'{max(0.0, a - t0):.1f} and {max(0.0, b - t0):.1f} s; the heading offset '
                            'estimated again after it')
-            for a, b, msg in j.axes_failed:
-                out.append(f'warning: constraint {j.spec.describe()}: the joint axes not estimated from '
-                           f'{max(0.0, a - t0):.1f}-{max(0.0, b - t0):.1f} s: '
-                           f'{msg.removeprefix("axes not estimated yet: ")}')
-            if not j.has_axes:
+            ref = j.refusals
+            if ref.count:  # the first refused span as it was, then one summary of them all
+                out.append(f'warning: constraint {j.spec.describe()}: {ref.first_line(t0)}')
+            if ref.count > 1 or (ref.count and not j.has_axes):
+                out.append(f'warning: constraint {j.spec.describe()}: the joint axes {ref.summary(t0)}'
+                           + ('' if j.has_axes else '; none estimated by the end'))
+            if not j.has_axes and not ref.count:
                 out.append(f'warning: constraint {j.spec.describe()}: '
                            f'{j.axes_message or "too little data to estimate the joint axes"}')
-            elif j.axes_message:
+            elif j.has_axes and j.axes_message:
                 out.append(f'constraint {j.spec.describe()}: {j.axes_message}')
             if j.n_good == 0:
                 out.append(f'warning: constraint {j.spec.describe()}: no usable estimate of the heading '
@@ -1712,6 +1787,26 @@ class OfflineConstraints:
         if self.corrector.hold_note:
             out.append(f'constraint {self.corrector.hold_note}')
         return out
+
+
+def axes_lines(corrector: ChainCorrector, period: float = AXES_SUMMARY_PERIOD) -> list[tuple[bool, str]]:
+    """Live: what to log of the joints' axis estimates since the last call, (warning, line): a
+    joint's first refused span as ``wimu process`` words it, then a summary of every refusal so
+    far at most once per ``period`` s of stamps (``AxesRefusals.due``), and the axes once they are
+    estimated (not a warning)."""
+    news, corrector.axes_news = corrector.axes_news, []
+    out = []
+    for j in news:
+        ref, name = j.refusals, j.spec.describe()
+        origin = ref.first[0] if j.t_origin is None and ref.first else (j.t_origin or 0.0)
+        if j.has_axes:
+            out.append((False, f'constraint {name}: {j.axes_message}'
+                        + (f' (after {ref.count} refused span{"s" if ref.count != 1 else ""})' if ref.count else '')))
+        elif ref.count and ref.due(ref.t_end, period):
+            line = ref.first_line(origin) if ref.count == 1 else 'the joint axes ' + ref.summary(origin)
+            out.append((True, f'constraint {name}: {line}; trying again on the next {j.s.axis_time:g} s '
+                              f'(summarised every {period:g} s)'))
+    return out
 
 
 OK, WARN, ERROR = 0, 1, 2
@@ -1744,7 +1839,8 @@ def diagnostics(corrector: ChainCorrector) -> list[JointDiagnostic]:
                   ('heading_offset_deg', f'{math.degrees(delta if math.isfinite(delta) else 0.0):.2f}'),
                   ('source', st.source), ('kind', j.spec.kind), ('estimates', str(len(j.estimates))),
                   ('axes', 'none' if j.spec.kind == 'ball' else 'given' if j.spec.axis_a is not None
-                           else ('estimated' if j.has_axes else 'pending')))
+                           else ('estimated' if j.has_axes else 'pending')),
+                  ('axes_refused_spans', str(j.refusals.count)))
         out.append(JointDiagnostic(level, f'wimu constraint {j.spec.describe()}', msg, values))
     return out
 

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -46,7 +47,15 @@ from wimu_ros.core.settings import ConstraintSettings, DriverSettings, JointSett
 from wimu_ros.core.types import COV_NOT_PROVIDED, COV_ORIENTATION
 from wimu_ros.nodes.params import (ParameterValueError, declare_all, publish_wanted, read_raw, sensor_names,
                                    with_receive_time)
-from wimu_ros.nodes.qos import DIAGNOSTICS_QOS, QOS
+from wimu_ros.nodes.qos import DIAGNOSTICS_QOS, QOS, RELEASE_RATE, Pacer
+
+PACE_TICK = 0.01
+"""s between the paced release's timer ticks (while a backlog is going out)."""
+PACE_BURST = 250
+"""samples: a release this large or smaller goes out at once (a sensor ahead of the others by
+``max_queue`` samples, the fused filter's first window); a larger one (the start hold) is paced."""
+PACE_CLOSE_WAIT = 5.0
+"""s: at shutdown the backlog goes out paced for at most its time at the pace and this long."""
 
 COV_ORIENTATION_T = tuple(COV_ORIENTATION.tolist())
 COV_NOT_PROVIDED_T = tuple(COV_NOT_PROVIDED.tolist())
@@ -124,6 +133,8 @@ class SensorTrack:
         ``node.downstream``; publishing only for subscribers outside."""
         self.downstream = node.downstream
         self.downstream_rpy = node.downstream_rpy
+        self.emit = node.emit
+        """A constraint's released samples out, paced after its start hold (``OrientationNode.emit``)."""
         self.check = units.SampleCheck(f'{self.where}/imu/data_raw', f'{self.where}/imu/mag')
         """Units and non-finite numbers (core.units), the rule of wimu process."""
         self.clock: ClockFeed | None = None
@@ -270,17 +281,19 @@ class SensorTrack:
             return
         # a joint constraint: out in stamp order with the other sensors of the chain (core.constraint)
         q6 = res.quat if res.quat6d is None else res.quat6d  # (None: the ecompass fallback, passed on as it is)
-        for rel in self.corrector.push(self.where, stamp * 1e-9, q6.tolist(), res.quat.tolist(),
-                                       res.mag_delta, mag, not res.fallback, (self, imu, res), (gyro, accel)):
-            track, m, r = rel.payload
-            r.valid = rel.valid
-            if rel.corrected:
-                x, y, z, w = rel.quat
-                r.pitch, r.yaw, r.roll = core_orientation._angles1(core_orientation.quat_to_matrix9(x, y, z, w))
-            track.publish(m, r, list(rel.quat))
+        released = self.corrector.push(self.where, stamp * 1e-9, q6.tolist(), res.quat.tolist(),
+                                       res.mag_delta, mag, not res.fallback, (self, imu, res), (gyro, accel))
+        if released:
+            self.emit(released)
         if self.corrector.hold_note and not self.corrector.hold_logged:
             self.corrector.hold_logged = True
             self.log.info(self.corrector.hold_note)
+        if self.corrector.axes_news:  # axes refused for a span, or estimated: said, summarised
+            for warn, line in core_constraint.axes_lines(self.corrector):
+                if warn:  # (one line per severity)
+                    self.log.warning(line)
+                else:
+                    self.log.info(line)
 
     def _note_fallback(self, fallback: bool, no_gyro: bool) -> None:
         """fused that cannot run (no gyroscope in the samples) says so once, and again when it can."""
@@ -294,6 +307,16 @@ class SensorTrack:
         elif not fallback and self._without_gyro:
             self._without_gyro = False
             self.logger.info(f'{self.prefix}: gyroscope samples again: method used: fused')
+
+    @staticmethod
+    def publish_released(rel) -> None:
+        """One sample out of the constraint (core.constraint.Released) on its sensor's topics."""
+        track, m, r = rel.payload
+        r.valid = rel.valid
+        if rel.corrected:
+            x, y, z, w = rel.quat
+            r.pitch, r.yaw, r.roll = core_orientation._angles1(core_orientation.quat_to_matrix9(x, y, z, w))
+        track.publish(m, r, list(rel.quat))
 
     def publish(self, imu: cdr_fast.ImuIn, res, quat: list) -> None:
         # the input message goes out again with its orientation filled in: header, rates,
@@ -337,6 +360,13 @@ class OrientationNode(Node):
                                                          rate_hz=float(cfg['rate_hz']) or FALLBACK_HZ,
                                                          executor=self.axes_worker)
                           if specs else None)
+        self.backlog: deque = deque()
+        """Released samples of the constraint waiting to go out at the paced rate (``emit``)."""
+        self.pacer = self.pace_timer = None
+        if self.corrector is not None and settings.startup_hold > 0:
+            # the held start comes out as one batch: paced (qos.Pacer) at RELEASE_RATE per sensor
+            self.pacer = Pacer(RELEASE_RATE * len(self.corrector.prefixes))
+            self.pace_timer = self.create_timer(PACE_TICK, self._drain_tick)
         self.tracks = [SensorTrack(self, p, cfg, wimu_sensors, self.corrector, direct) for p in prefixes]
         self.by_prefix = {t.where: t for t in self.tracks}
         try:
@@ -376,6 +406,56 @@ class OrientationNode(Node):
             if mag is not None:
                 track.on_mag(mag)
             track.on_imu(imu)
+
+    def emit(self, released: list) -> None:
+        """A constraint's released samples (in stamp order) out on their topics: at once, except
+        a batch of more than PACE_BURST (the start hold's) and whatever comes while one is still
+        going out, which wait in ``backlog`` and go out at the paced rate (``Pacer``: RELEASE_RATE
+        samples/s per sensor), in order, their stamps unchanged; the timer drains it, and every
+        new sample meanwhile (lab: in the driver's thread, under ``lock``)."""
+        if self.pacer is None or (not self.backlog and len(released) <= PACE_BURST):
+            for rel in released:
+                SensorTrack.publish_released(rel)
+            return
+        if not self.backlog and self.pace_timer.is_canceled():
+            self.pace_timer.reset()
+        self.backlog.extend(released)
+        self._drain()
+
+    def _drain(self) -> None:
+        """The samples of ``backlog`` the pacer allows now; the timer stops once it is empty after
+        the start hold."""
+        backlog = self.backlog
+        n = self.pacer.take(time.monotonic(), len(backlog))
+        for _ in range(n):
+            SensorTrack.publish_released(backlog.popleft())
+        if not backlog and not self.corrector.holding:
+            self.pace_timer.cancel()
+
+    def _drain_tick(self) -> None:
+        with self.lock:
+            self._drain()
+
+    def close(self) -> None:
+        """At shutdown nothing held is lost: the constraint's queued and held samples released
+        (``ChainCorrector.flush``, as ``wimu process`` ends) and the backlog sent at the paced rate
+        (at most PACE_CLOSE_WAIT s beyond its time at that rate)."""
+        if self.corrector is None:
+            return
+        with self.lock:
+            released = self.corrector.flush()
+            if self.pacer is None:
+                self.emit(released)
+                return
+            self.backlog.extend(released)
+            deadline = time.monotonic() + len(self.backlog) / self.pacer.rate + PACE_CLOSE_WAIT
+            while self.backlog and time.monotonic() < deadline:
+                self._drain()
+                if self.backlog:
+                    time.sleep(PACE_TICK)  # (the pace itself: no one else to wait for)
+            for rel in list(self.backlog):  # (past the deadline: the rest at once)
+                SensorTrack.publish_released(rel)
+            self.backlog.clear()
 
     def publish_diagnostics(self) -> None:
         """One status per joint: confidence of the heading it observes (core.constraint.diagnostics);

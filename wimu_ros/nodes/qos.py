@@ -46,3 +46,33 @@ def not_acked_line(late: list[str], timeout: float = SHUTDOWN_ACK_WAIT) -> str:
     """The shutdown warning for ``wait_for_acks``' late topics."""
     return (f'shutdown: {len(late)} topic(s) not acknowledged by every reliable subscriber in '
             f'{timeout:g} s, a subscriber behind may lose their last messages: ' + ', '.join(late))
+
+
+RELEASE_RATE = 400.0
+"""samples/s per topic: a backlog of samples (the orientation node's constraint start hold,
+``constraint_hold``: 2 x 2200 samples at once for a 22 s hold at 100 Hz) goes out at most this
+fast (``Pacer``), new samples queued behind it, so a subscriber's QoS depth (1000, ``QOS``) holds
+2.5 s of it: one that stalls for a moment loses nothing. Published at once, beside a CPU hog,
+about 1000 of the 3000 held samples of a topic were overwritten before its subscriber took them."""
+
+RELEASE_BURST = 0.05
+"""s of ``RELEASE_RATE`` a ``Pacer`` gives at once after a pause (its bucket's size)."""
+
+
+class Pacer:
+    """A token bucket: ``take(now, want)`` gives how many of ``want`` samples may go out at
+    time ``now`` (s, monotonic) at ``rate`` samples/s, at most ``rate * RELEASE_BURST`` at once."""
+
+    def __init__(self, rate: float) -> None:
+        self.rate = float(rate)
+        self.size = max(1.0, self.rate * RELEASE_BURST)
+        self.tokens = self.size
+        self.last: float | None = None
+
+    def take(self, now: float, want: int) -> int:
+        if self.last is not None:
+            self.tokens = min(self.size, self.tokens + max(0.0, now - self.last) * self.rate)
+        self.last = now
+        n = min(int(want), int(self.tokens))
+        self.tokens -= n
+        return n
