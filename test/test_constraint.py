@@ -737,3 +737,59 @@ def test_bulk_push_takes_the_rows_of_a_plain_chain_in_bulk(monkeypatch):
         for p in ('/a', '/b'):
             stage.feed(p, {k: v[i:i + 100] for k, v in res[p].items()})
     assert len(pushed) <= 2  # the first row of /a, then /b's first: bulk from there
+
+
+def test_axes_refused_on_slow_motion_live_lines_first_then_every_period():
+    """The slow 20 Hz motion of benchmarks/offline.py (every 20 s span refused), 12 minutes row by
+    row through ``ChainCorrector.push`` as the live node pushes, ``axes_lines`` after each: one
+    warning at the first refused span, then a summary at the first refusal at least
+    AXES_SUMMARY_PERIOD s of stamps after the one last said (two here: the rule written out in the
+    test), each counting every span refused by then; nothing for the spans between;
+    ``diagnostics`` WARN all along after the first, its message the summary, never NaN."""
+    from wimu_ros.core.calibration import shimmer_default
+    from wimu_ros.core.simulate import simulate_session
+
+    s = simulate_session('free', 720.0, 20.0, 2, gyro=True, seed=11)
+    res = {}
+    for p, (nid, r) in zip(('/a', '/b'), sorted(s.raw.items())):
+        cal = shimmer_default(node_id=nid)
+        a, g = cal.accel_si(r.accel.astype(float)), cal.gyro_si(r.gyro.astype(float))
+        out = FusedMethod(preset='shimmer').batch(a, None, g, 0.05)
+        out.update(stamp=np.round((100.0 + np.arange(len(a)) * 0.05) * 1e9).astype(np.int64), gyro=g, accel=a,
+                   mag=None, dt=np.full(len(a), 0.05))
+        res[p] = out
+    corr = cs.ChainCorrector([cs.parse_spec('/a:/b:elbow')], rate_hz=20.0)
+    said, levels, ends = [], [], []
+    j = corr.joints['/b']
+    for k in range(len(res['/a']['stamp'])):
+        for p in ('/a', '/b'):
+            n = j.refusals.count
+            corr.push(p, *cs._row_args(res[p], k, float(res[p]['stamp'][k]) * 1e-9))
+            if j.refusals.count != n:
+                ends.append(j.refusals.t_end)  # every refused span's end
+            for warn, line in cs.axes_lines(corr):
+                said.append((warn, line, j.refusals.count, corr._now))
+        if k % 200 == 0:
+            levels.append(cs.diagnostics(corr)[0])
+    assert not j.has_axes and j.refusals.count == len(ends) >= 25, j.refusals
+    assert [w for w, *_ in said] == [True, True, True], said
+    a, b = (x - j.t_origin for x in j.refusals.first[:2])  # (the first span: 20 s of pairs)
+    assert said[0][1].startswith(f'constraint /a:/b:elbow: the joint axes not estimated from {a:.1f}-{b:.1f} s: too '
+                                 f'little motion between {a:.1f} and {b:.1f} s (excitation ') and said[0][2] == 1
+    assert abs(b - a - 20.0) < 0.1
+    assert said[0][1].endswith('; trying again on the next 20 s (summarised every 300 s)')
+    # the rule written out: a summary at the first refused span ending a period after the last said
+    due, last = [1], ends[0]
+    for k, e in enumerate(ends[1:], 2):
+        if e - last >= cs.AXES_SUMMARY_PERIOD:
+            due.append(k)
+            last = e
+    assert [n for _, _, n, _ in said] == due and len(due) == 3, (said, ends)
+    for _, line, n, _ in said[1:]:
+        assert line.startswith(f'constraint /a:/b:elbow: the joint axes refused for {n} spans, {a:.1f}-'
+                               f'{ends[n - 1] - j.t_origin:.1f} s: too little motion: flex and pronate the elbow '
+                               f'while moving the upper arm ({n} spans, excitation 0.'), line
+    after = [d for d in levels if dict(d.values)['axes_refused_spans'] != '0']
+    assert after and all(d.level == cs.WARN and d.message.startswith('no joint axes yet: refused for ')
+                         and dict(d.values)['axes'] == 'pending' for d in after)
+    assert all(math.isfinite(float(dict(d.values)['heading_offset_deg'])) for d in levels)
