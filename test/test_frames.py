@@ -1,4 +1,6 @@
 """Angle conventions (core/frames.py): exact inverses and the paper's relations."""
+import math
+
 import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
@@ -114,3 +116,30 @@ def test_quaternion_rows_are_the_scalar_helpers_row_by_row():
     one = frames.turn_z_rows(q, 0.3)  # one angle for every row
     assert one.tolist() == [list(frames.turn_z(a, 0.3)) for a in q.tolist()]
     assert frames.turn_z((0.0, 0.0, 0.0, 1.0), np.pi / 2) == pytest.approx((0.0, 0.0, np.sqrt(0.5), np.sqrt(0.5)))
+
+
+def test_one_wrap_to_minus_pi_exclusive_pi_inclusive():
+    """frames.wrap_pi / wrap_angle, and the constraint's wrap and _wrap (the same functions):
+    (-pi, pi] as ROS's angles::normalize_angle, the same numbers for one float and arrays (the
+    constraint's wrap gave [-pi, pi) by another formula: -pi for pi)."""
+    from wimu_ros.core import constraint
+
+    a = np.array([math.pi, -math.pi, 3 * math.pi, -3 * math.pi, 0.0, 1e-17, -1e-17, 7.5, -7.5, 2 * math.pi])
+    w = frames.wrap_pi(a)
+    assert w[0] == math.pi and w[1] == math.pi and w[2] == math.pi and w[3] == math.pi
+    assert np.all((w > -math.pi) & (w <= math.pi))
+    rng = np.random.default_rng(3)
+    b = np.concatenate([a, rng.uniform(-50, 50, 500)])
+    one = [frames.wrap_angle(x) for x in b.tolist()]
+    assert one == frames.wrap_pi(b).tolist() == [constraint.wrap(x) for x in b.tolist()]
+    assert constraint._wrap(b).tolist() == one
+
+
+def test_turn_z_wxyz_rows_is_turn_z_in_vqf_order():
+    rng = np.random.default_rng(4)
+    q = rng.normal(size=(50, 4))
+    q /= np.linalg.norm(q, axis=1)[:, None]
+    wxyz = q[:, [3, 0, 1, 2]]
+    got = frames.turn_z_wxyz_rows(wxyz, 0.7)
+    want = np.array([frames.turn_z(r, 0.7) for r in q.tolist()])
+    assert got[:, [1, 2, 3, 0]].tolist() == want.tolist()

@@ -123,3 +123,16 @@ def test_unknown_node_needs_small_forward_steps():
     assert _unknown_confirmed(too_far) == set()
     with_duplicate = [1, 2, 2, 3, 4]
     assert _unknown_confirmed(with_duplicate) == set()
+
+
+@given(st.one_of(st.none(), numbers), st.lists(numbers, max_size=12), st.lists(st.integers(0, 3), max_size=12))
+def test_next_steps_is_packet_step_next_in_bulk(last, jumps, small):
+    """The bulk NEXT test (SensorHealth.packet_batch's; its counts against ``packet``'s:
+    test_driver_core_bulk) by the same rule: runs of next numbers, small gaps, duplicates and
+    wild jumps across the wrap."""
+    seq, x = [], 0 if last is None else last
+    for k, j in enumerate(jumps):
+        x = (x + (small[k] if k < len(small) else 1)) % PACKET_MOD if j % 3 else j
+        seq.append(x)
+    want = [pn.packet_step(last if k == 0 else seq[k - 1], v).kind == pn.NEXT for k, v in enumerate(seq)]
+    assert pn.next_steps(last, seq).tolist() == want

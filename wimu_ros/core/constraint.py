@@ -95,7 +95,7 @@ from typing import Any, Optional, Sequence
 
 import numpy as np
 
-from .frames import rotate, rotate_rows, turn_z, turn_z_rows  # noqa: F401 (the names of this module too)
+from .frames import rotate, rotate_rows, turn_z, turn_z_rows, wrap_angle, wrap_pi  # noqa: F401 (the names of this module too)
 from .pairing import MAX_GAP
 from .rate import estimate_rate
 
@@ -283,13 +283,10 @@ elbow's: that estimate is not used, the next ones come every quarter period). Hi
 100 Hz, B out 25-30 s: 1.21 deg RMSE after 10 s at 0.0, 1.45 at 0.2, 4.29 before restarts."""
 
 
-def wrap(a: float) -> float:
-    """To [-pi, pi)."""
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
-
-
-def _wrap(a):
-    return np.mod(np.asarray(a, dtype=float) + np.pi, 2.0 * np.pi) - np.pi
+wrap = wrap_angle
+"""To (-pi, pi], one number (``frames.wrap_angle``: the package's one wrap)."""
+_wrap = wrap_pi
+"""``wrap`` of arrays (``frames.wrap_pi``)."""
 
 
 @dataclass(frozen=True)

@@ -246,9 +246,16 @@ def matrix_to_quat(R) -> np.ndarray:
 
 
 def wrap_pi(a) -> np.ndarray:
-    """Wrap angles to (-pi, pi]."""
+    """Wrap angles to (-pi, pi] (ROS's ``angles::normalize_angle``: pi stays pi, -pi is pi).
+    The one wrap of the package: ``wrap_angle`` is the same for one number."""
     a = np.asarray(a, dtype=float)
     return np.pi - np.mod(np.pi - a, 2.0 * np.pi)
+
+
+def wrap_angle(a: float) -> float:
+    """``wrap_pi`` of one float (math, not numpy: per sample live), to (-pi, pi]: the same
+    numbers (Python's float % and numpy's mod round alike)."""
+    return math.pi - (math.pi - a) % (2.0 * math.pi)
 
 
 # -- unit quaternions (x, y, z, w), scalar and in rows with the same numbers --------------------
@@ -288,6 +295,13 @@ def turn_z_rows(q: np.ndarray, angle) -> np.ndarray:
     s = np.fromiter(map(math.sin, half), float, len(half))
     c = np.fromiter(map(math.cos, half), float, len(half))
     return np.stack(_turned_z(q.T, s, c), axis=1)
+
+
+def turn_z_wxyz_rows(q: np.ndarray, angle: float) -> np.ndarray:
+    """``turn_z_rows`` of rows in (w, x, y, z) order (VQF's) by one angle: the same numbers."""
+    q = np.asarray(q, dtype=float)
+    x, y, z, w = _turned_z((q[:, 1], q[:, 2], q[:, 3], q[:, 0]), math.sin(0.5 * angle), math.cos(0.5 * angle))
+    return np.stack([w, x, y, z], axis=1)
 
 
 def _turned_z(q, s, c) -> tuple:

@@ -13,8 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .packet_numbers import DUPLICATE, RESTART, packet_step
-from .types import PACKET_MOD
+from .packet_numbers import DUPLICATE, RESTART, next_steps, packet_step
 
 OK, WARN, ERROR, STALE = 0, 1, 2, 3
 LEVEL_NAMES = {OK: 'OK', WARN: 'WARN', ERROR: 'ERROR', STALE: 'STALE'}
@@ -106,15 +105,9 @@ class SensorHealth:
                 self.packet(number, level, rx, samples)
             return
         nums = np.asarray(numbers, dtype=np.int64)
-        prev = np.empty(n, dtype=np.int64)
-        prev[1:] = nums[:-1]
-        prev[0] = nums[0] - 1 if self._last_number is None else self._last_number
         gaps = np.zeros(n, dtype=np.int64)
-        odd = np.flatnonzero((nums - prev) % PACKET_MOD != 1)   # not NEXT: the rule itself decides
-        if self._last_number is None:
-            odd = np.concatenate([[0], odd])
-        for k in odd.tolist():
-            step = packet_step(None if k == 0 and self._last_number is None else int(prev[k]), int(nums[k]))
+        for k in np.flatnonzero(~next_steps(self._last_number, nums)).tolist():   # not NEXT: by the rule
+            step = packet_step(self._last_number if k == 0 else int(nums[k - 1]), int(nums[k]))
             gaps[k] = step.lost
             self.duplicates += step.kind == DUPLICATE
             self.restarts += step.kind == RESTART

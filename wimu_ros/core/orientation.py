@@ -626,7 +626,7 @@ class FusedMethod:
         """After a dropout: VQF starts again (its inclination from the next accelerometer
         samples at once), keeping its gyro bias estimate; the gyro is not integrated over the
         gap (the sample's rate is that of its own interval, not the gap's mean)."""
-        self._heading_from = _turn_wxyz(self._vqf.getQuat6D()[None, :], self._yaw6)[0]
+        self._heading_from = frames.turn_z_wxyz_rows(self._vqf.getQuat6D()[None, :], self._yaw6)[0]
         bias, sigma = self._vqf.getBiasEstimate()
         self._vqf.resetState()
         self._vqf.setBiasEstimate(bias, sigma)
@@ -645,7 +645,7 @@ class FusedMethod:
             self._heading_from = None
         if self._yaw6 == 0.0:
             return q6, delta
-        return _turn_wxyz(q6, self._yaw6), np.mod(delta - self._yaw6 + math.pi, 2.0 * math.pi) - math.pi
+        return frames.turn_z_wxyz_rows(q6, self._yaw6), frames.wrap_pi(delta - self._yaw6)
 
     def _update_batch(self, f: vqf.VQF, gyro: np.ndarray, dts: np.ndarray, a_in: np.ndarray,
                       m_in: np.ndarray, gaps: np.ndarray) -> dict:
@@ -766,13 +766,6 @@ class FusedMethod:
             out['valid'][use] = (acc_ok & mag_ok)[use]
         out['fallback'] = fallback
         return out
-
-
-def _turn_wxyz(q: np.ndarray, yaw: float) -> np.ndarray:
-    """Rows (w, x, y, z) turned by ``yaw`` about the world's vertical: Rz(yaw) (x) q."""
-    c, s = math.cos(0.5 * yaw), math.sin(0.5 * yaw)
-    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-    return np.stack([c * w - s * z, c * x - s * y, c * y + s * x, c * z + s * w], axis=1)
 
 
 def _no_params(name: str, kw: dict) -> None:

@@ -20,6 +20,8 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import numpy as np
+
 from .types import PACKET_MOD
 
 FIRST, NEXT, LOST, DUPLICATE, RESTART = 'first', 'next', 'lost', 'duplicate', 'restart'
@@ -46,12 +48,22 @@ class PacketStep(NamedTuple):
         return self.kind in (FIRST, NEXT, LOST)
 
 
+def forward_distance(last, number):
+    """(number - last) mod PACKET_MOD, of ints or of integer arrays alike (int64: no wrap of
+    the subtraction itself)."""
+    return (number - last) % PACKET_MOD
+
+
+NEXT_DISTANCE = 1
+"""The forward distance of ``NEXT``: nothing lost, nothing repeated."""
+
+
 def packet_step(last: int | None, number: int) -> PacketStep:
     """The step from packet number ``last`` (None: none yet) to ``number`` (module docstring)."""
     if last is None:
         return PacketStep(FIRST, 1)
-    diff = (int(number) - int(last)) % PACKET_MOD
-    if diff == 1:
+    diff = forward_distance(int(last), int(number))
+    if diff == NEXT_DISTANCE:
         return PacketStep(NEXT, 1)
     if diff == 0:
         return PacketStep(DUPLICATE, 0)
@@ -59,3 +71,16 @@ def packet_step(last: int | None, number: int) -> PacketStep:
         return PacketStep(LOST, diff)
     return PacketStep(RESTART, diff)
 
+
+
+def next_steps(last: int | None, numbers: np.ndarray) -> np.ndarray:
+    """``packet_step(before, number).kind == NEXT`` of each of ``numbers`` after the one
+    before it (the first after ``last``; None: the first is FIRST, not NEXT), in bulk:
+    ``SensorHealth.packet_batch`` takes the runs of them at once, every other step by
+    ``packet_step``."""
+    nums = np.asarray(numbers, dtype=np.int64)
+    out = np.empty(len(nums), dtype=bool)
+    if len(nums):
+        out[1:] = forward_distance(nums[:-1], nums[1:]) == NEXT_DISTANCE
+        out[0] = last is not None and forward_distance(int(last), int(nums[0])) == NEXT_DISTANCE
+    return out
