@@ -87,7 +87,9 @@ class ProcessOptions(Settings):
     in the bag (``auto`` fused preset: shimmer for /wimu/<name>, default for the others);
     ``from_raw`` False decodes /wimu/raw only when the bag has no sensor topics or a
     ``calibration`` and no ``prefixes``; ``reference_window`` [0, 0] captures nothing;
-    ``constraint_hold`` 0 holds ``OFFLINE_HOLD`` s with a reference window."""
+    ``constraint_hold`` 0 holds ``OFFLINE_HOLD`` s with a reference window, else
+    ``ESTIMATED_AXES_HOLD`` s where a hinge's or elbow's axes are estimated (counted from the
+    joint's first motion, ``core.constraint.REST_HOLD``), else nothing."""
 
     method: str = shared(OrientationSettings, 'method')
     fused_preset: str = shared(OrientationSettings, 'fused_preset')

@@ -480,7 +480,8 @@ class ConstraintSettings(Settings):
         0.0, "hold the chain's samples at the start until every joint's heading is established, at most "
         "this long (s of stamps), then publish them with it: a posture held at the start (the "
         "joint_angles node's reference_window) is captured in the right heading; 0: publish at once "
-        "(wimu process: 600 with --reference-window)", limit=limits.NON_NEGATIVE_S, metavar='S')
+        "(wimu process: 600 with --reference-window, else the first axis span, its delay and 3 s "
+        "where a hinge's or elbow's axes are estimated)", limit=limits.NON_NEGATIVE_S, metavar='S')
 
 
 def _window_ok(v) -> bool:
