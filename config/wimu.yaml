@@ -72,6 +72,8 @@ wimu_orientation:
     #   default: the same for a gyro whose reading is the mean rate over each interval
     #            (most digital IMUs, e.g. read through `prefixes`)
     #   vqf:     the vqf package's own defaults
+    #   large_bias: default with the gyro bias estimate up to 6 deg/s (VQF's clip is 2):
+    #            gyros with a larger bias, learned at rest (hold still at the start)
     fused_preset: auto
     # SI calibration files or folders for the topics read (domain: si, from
     # `wimu calibrate --method ellipsoid --from-bag BAG --prefix P --out FILE`); each applies

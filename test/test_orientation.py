@@ -270,7 +270,7 @@ def test_fused_parameters_presets_and_vqf_names():
     f = make_method('fused', preset='vqf', rest_th_gyr=0.25, magDistRejectionEnabled=False)
     f.update(*readings(np.eye(3)), np.zeros(3), 0.01)
     assert f._vqf.params == {**VQF_DEFAULTS, 'restThGyr': 0.25, 'magDistRejectionEnabled': False}
-    assert vqf.VQF(0.01).params == VQF_DEFAULTS and set(FUSED_PRESETS) == {'default', 'vqf', 'shimmer'}
+    assert vqf.VQF(0.01).params == VQF_DEFAULTS and set(FUSED_PRESETS) == {'default', 'vqf', 'shimmer', 'large_bias'}
     for kw, match in [({'rest_th': 1.0}, "unknown parameter 'rest_th'.*rest_th_gyr"),
                       ({'preset': 'fast'}, "unknown fused preset 'fast'"),
                       ({'rest_th_gyr': 'x'}, 'rest_th_gyr must be a finite number'),

@@ -352,3 +352,27 @@ def test_combined_mode_without_any_magnetometer_topic_says_so(chain, tmp_path):
     for p in (PA, PB):
         assert np.array_equal(outputs(tmp_path / 'both.bag', p)[1], outputs(tmp_path / 'free.bag', p)[1])
     assert rmse_after(chain, tmp_path / 'both.bag') < 2.0
+
+
+def test_a_gyro_bias_beyond_the_filters_limit_is_named_and_the_large_bias_preset_learns_it(tmp_path):
+    """Consumer gyros: 4-5 deg/s of bias on each sensor's axes, the start held still for 10 s.
+    The default preset's bias estimate stops at VQF's 2 deg/s clip (rest is not even detected,
+    the gyro reading more than the clip at rest): one warning per sensor naming the topic, the
+    limit and the preset that learns it (before: nothing said); ``--fused-preset large_bias``
+    learns the bias at rest, no warning: RMSE of B relative to A after 10 s 17.4 -> 1.8 deg."""
+    ch = sc.make_chain('hinge', duration=60.0, seed=4, axis_a=AXIS_A, axis_b=AXIS_B, gyro_bias_deg=5.0,
+                       still=(0.0, 10.0))
+    write_lab_bag(tmp_path / 'in.bag', ch)
+    base = ('--method', 'fused', '--prefix', PA, '--prefix', PB, '--constraint', SPEC)
+    r = wimu_process(tmp_path / 'in.bag', tmp_path / 'd.bag', *base, '--fused-preset', 'default')
+    assert r.returncode == 0, r.stderr
+    warn = [ln for ln in r.stderr.splitlines() if 'biasClip' in ln]
+    assert warn == [f"wimu process: warning: {p}/imu/data_raw: the fused filter's gyro bias estimate is at its "
+                    "limit, 2 deg/s (VQF biasClip; fused preset default): the gyroscope's bias is likely larger "
+                    "and the 6D heading drifts; --fused-preset large_bias and a few seconds held still at the "
+                    "start learn it" for p in (PA, PB)], r.stderr
+    big = wimu_process(tmp_path / 'in.bag', tmp_path / 'b.bag', *base, '--fused-preset', 'large_bias')
+    assert big.returncode == 0 and 'biasClip' not in big.stderr, big.stderr
+    assert 'fused preset large_bias (default with the gyro bias estimate up to 6 deg/s)' in big.stderr
+    before, after = rmse_after(ch, tmp_path / 'd.bag'), rmse_after(ch, tmp_path / 'b.bag')
+    assert after < 2.5 and after < 0.2 * before, (before, after)  # measured 17.4 -> 1.8 deg

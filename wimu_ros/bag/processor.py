@@ -756,6 +756,13 @@ def _process(inp: str | Path, out: Path, tmp: Path, opts: ProcessOptions | None,
                                 'are ecompass (no usable gyroscope sample)')
         report.warnings += [n for t in tracks.values() for n in t.check.notes + t.check.dropped_notes()]
         report.warnings += clocks.notes + clocks.drift_notes()
+        for t in tracks.values():
+            limit = getattr(t.method, 'bias_at_limit', lambda: None)()
+            if limit is not None:
+                report.warnings.append(
+                    f'{t.source}: the fused filter\'s gyro bias estimate is at its limit, {limit[1]:g} deg/s (VQF '
+                    f'biasClip; fused preset {t.preset}): the gyroscope\'s bias is likely larger and the 6D heading '
+                    'drifts; --fused-preset large_bias and a few seconds held still at the start learn it')
         report.rates = {t.name: t.gate.rate for t in tracks.values()}
         report.notes += [t.gate.note for t in tracks.values() if t.gate.note and not t.gate.warning]
         report.warnings += [t.gate.note for t in tracks.values() if t.gate.warning]

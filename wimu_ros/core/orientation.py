@@ -465,16 +465,25 @@ VQF kept the field it first saw as "disturbed" and ran on gyro heading alone,
 and a magnet near the forearm then went unnoticed. On BROAD both change the
 result by under 0.06 deg (benchmarks/broad.py)."""
 
+LARGE_BIAS_CLIP = 6.0
+"""deg/s: VQF's biasClip of the ``large_bias`` preset (the vqf package's 2.0 clips the bias estimate
+and stops rest detection where the gyro reads more at rest: consumer MEMS gyros, 2-5 deg/s)."""
+
 FUSED_PRESETS: dict[str, dict] = {
     'default': dict(ARM_VQF_PARAMS),
     'vqf': {},
     'shimmer': {**ARM_VQF_PARAMS, 'gyro_sampling': 'instant'},
+    'large_bias': {**ARM_VQF_PARAMS, 'biasClip': LARGE_BIAS_CLIP},
 }
 """Named ``fused`` settings. ``default``: ARM_VQF_PARAMS, gyro samples taken as
 the mean rate over the interval before each (VQF's assumption; right for
 BROAD's IMU). ``vqf``: exactly the vqf package's defaults. ``shimmer``:
 ``default`` for a gyro sampled at the instant (the Shimmer2r's analog gyro read
-by the ADC, and the simulator's): the trapezoid rule of ``FusedMethod``."""
+by the ADC, and the simulator's): the trapezoid rule of ``FusedMethod``. ``large_bias``:
+``default`` with the bias estimate clipped at LARGE_BIAS_CLIP instead of 2 deg/s, for gyros
+whose bias is larger (learned at rest: hold still a few seconds at the start); a steady turn
+slower than that may then be taken for bias. Hinge, 5 deg/s bias per axis, 10 s held still at
+the start (benchmarks/robust.py, two seeds): 1.42 / 11.06 -> 0.44 / 2.03 deg RMSE after 10 s."""
 
 NODE_FUSED_PRESET = 'shimmer'
 """The preset the orientation node and ``wimu process`` use for the WIMU's own sensors
@@ -505,7 +514,8 @@ def describe_fused_preset(preset: str) -> str:
     """One line naming a preset and what it is for (for logs and ``wimu process`` output)."""
     what = {'shimmer': 'gyro sampled at the instant, the Shimmer2r\'s',
             'default': 'gyro averaged over each interval, most digital IMUs',
-            'vqf': "the vqf package's own defaults"}.get(preset, 'custom')
+            'vqf': "the vqf package's own defaults",
+            'large_bias': f'default with the gyro bias estimate up to {LARGE_BIAS_CLIP:g} deg/s'}.get(preset, 'custom')
     return f'fused preset {preset} ({what})'
 
 
@@ -621,6 +631,16 @@ class FusedMethod:
             self._max_gap = max(MAX_GAP, GAP_PERIODS * self._ts)
             self._vqf = vqf.VQF(self._ts, **self.vqf_params)
         return self._vqf
+
+    def bias_at_limit(self) -> Optional[tuple[float, float]]:
+        """(largest axis of VQF's gyro bias estimate, its clip), deg/s, when the estimate has reached
+        the clip (VQF's biasClip: the gyroscope's bias is likely larger, so the 6D heading drifts);
+        None otherwise or before the first sample."""
+        if self._vqf is None:
+            return None
+        clip = float(self._vqf.params['biasClip'])
+        top = float(np.max(np.abs(self._vqf.getBiasEstimate()[0]))) * 180.0 / math.pi
+        return (top, clip) if top >= 0.99 * clip else None
 
     def _restart(self) -> None:
         """After a dropout: VQF starts again (its inclination from the next accelerometer
