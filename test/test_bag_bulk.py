@@ -228,3 +228,47 @@ def test_unsynced_schema_writes_the_same_database(tmp_path):
     assert files[True] == files[False]
     got, counts, _ = _content(tmp_path / 'False' / 'bag')
     assert [(t, m, s, d) for t, m, s, d in got] == [(t, m, s, bytes(d)) for t, m, s, d in msgs]
+
+
+def _tables(bag):
+    """Every table of a bag's database, row by row, and its schema."""
+    with sqlite3.connect(next(bag.glob('*.db3'))) as conn:
+        tables = {t: conn.execute(f'SELECT * FROM {t} ORDER BY 1').fetchall()
+                  for t in ('messages', 'topics', 'message_definitions', 'metadata', 'schema')}
+        tables['sqlite_master'] = conn.execute('SELECT * FROM sqlite_master ORDER BY name').fetchall()
+        tables['integrity'] = conn.execute('PRAGMA integrity_check').fetchall()
+    return tables
+
+
+@pytest.mark.parametrize('copy', ['file', 'rows'])
+def test_scratch_writer_on_apsw_writes_the_plain_writers_database(tmp_path, copy):
+    """``BagWriter(scratch=True)`` (wimu process) writes through apsw's SQLite
+    (``_ApswConnection``): the copy of a bag, then rows one by one, in bulk and in blocks,
+    give the same tables as the durable writer on Python's sqlite3, and the transactions
+    end where sqlite3's would (nothing pending after a flush)."""
+    msgs = _messages()
+    with wr.BagWriter(tmp_path / 'src') as w:
+        w.write_many(msgs[:500])
+    lay = cf.joint_state_layout(['a', 'b'])
+    block = cf.encode_buffer(lay, 10, {**cf.stamp_fields(np.array(STAMPS[:10])),
+                                       'position': np.c_[np.arange(10.0), np.arange(10.0)]})
+    topics = {'/wimu/upper_arm/imu/data_raw', '/arm/joint_states', '/wimu/raw_text'}
+    with BagReader(tmp_path / 'src') as src:
+        files = src.sqlite_files()
+        for scratch in (False, True):
+            (tmp_path / str(scratch)).mkdir()
+            with wr.BagWriter(tmp_path / str(scratch) / 'bag', durable=not scratch, scratch=scratch) as w:
+                assert (type(w._writer.storage.conn) is wr._ApswConnection) is scratch
+                if copy == 'rows':  # a topic first: the copy goes row by row (ATTACH)
+                    w.write_raw('/wimu/other', 'std_msgs/msg/String', STAMPS[3], msgs[2][3])
+                assert w.copy_sqlite(files, topics)
+                w.write_raw(*msgs[600])
+                w.write_many(msgs[501:600])
+                w.write_block('/wimu/block', wr.JOINT_STATE, STAMPS[:10], block, lay.size)
+                w.flush()
+                if scratch:
+                    assert w._writer.storage.conn._db.getautocommit()
+                    assert w._writer.storage.conn.execute('PRAGMA journal_mode').fetchone() == ('off',)
+    assert _tables(tmp_path / 'True' / 'bag') == _tables(tmp_path / 'False' / 'bag')
+    got, counts, _ = _content(tmp_path / 'True' / 'bag')
+    assert counts['/wimu/block'] == 10 and sum(counts.values()) == 500 + 1 + 99 + 10 + (copy == 'rows')

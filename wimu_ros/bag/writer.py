@@ -11,6 +11,7 @@ needs rclpy.
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import sqlite3
 import struct
@@ -22,6 +23,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any
 
+import apsw
 import numpy as np
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.rosbag2.enums import CompressionMode
@@ -58,6 +60,75 @@ class _UnsyncedSqlite3Writer(Sqlite3Writer):
     SQLITE_SCHEMA = 'PRAGMA synchronous=OFF;\n' + Sqlite3Writer.SQLITE_SCHEMA
 
 
+class _ApswConnection:
+    """What rosbags' SQLite writer and ``BagWriter`` call of a ``sqlite3.Connection`` (and of
+    its cursor: ``cursor()`` is the connection itself), over an apsw connection: apsw links a
+    newer SQLite than Python's ``sqlite3`` on this platform, whose bulk inserts into a bag
+    with the ``timestamp_idx`` index take less CPU (``write_blocks``: 0.44-0.47 s instead of
+    0.53 s for the 360,000 output rows of an hour's 2-sensor 20 Hz bag). The ``sqlite3``
+    module's transactions (its default ``isolation_level``): a statement that changes rows
+    opens one when none is open, ``commit`` ends it, other statements run as they are. For
+    the scratch bags of ``wimu process`` only (``BagWriter(scratch=True)``). rosbags' last
+    statement, ``PRAGMA optimize``, is left out: the newer SQLite runs ANALYZE there (tables
+    ``sqlite_stat1`` and ``sqlite_stat4`` in the bag, a schema other than rosbags' own, which
+    ``copy_sqlite`` of that bag would then refuse to copy whole), the older one did not."""
+
+    _CHANGES = re.compile(r'\s*(INSERT|UPDATE|DELETE|REPLACE)\b', re.IGNORECASE)
+
+    def __init__(self, path: str | Path) -> None:
+        self._db = apsw.Connection(str(path), flags=apsw.SQLITE_OPEN_READWRITE | apsw.SQLITE_OPEN_CREATE
+                                   | apsw.SQLITE_OPEN_URI)
+
+    def _begin(self, sql: str) -> None:
+        if self._db.getautocommit() and self._CHANGES.match(sql):
+            self._db.execute('BEGIN')
+
+    def cursor(self) -> _ApswConnection:
+        return self
+
+    def execute(self, sql: str, params: Sequence[Any] = ()) -> Any:
+        if sql.strip().upper() == 'PRAGMA OPTIMIZE':
+            return self._db.execute('SELECT 1 WHERE 0')
+        self._begin(sql)
+        return self._db.execute(sql, params)
+
+    def executemany(self, sql: str, rows: Any) -> Any:
+        self._begin(sql)
+        return self._db.executemany(sql, rows)
+
+    def executescript(self, script: str) -> Any:
+        self.commit()  # as sqlite3's: the open transaction first, then the script as it is
+        return self._db.execute(script)
+
+    def commit(self) -> None:
+        if not self._db.getautocommit():
+            self._db.execute('COMMIT')
+
+    def rollback(self) -> None:
+        if not self._db.getautocommit():
+            self._db.execute('ROLLBACK')
+
+    def close(self) -> None:
+        self._db.close()
+
+
+class _ScratchSqlite3Writer(_UnsyncedSqlite3Writer):
+    """The unsynced writer on an ``_ApswConnection`` (``BagWriter(scratch=True)``)."""
+
+    def __init__(self, path: Path, compression: CompressionMode) -> None:
+        if compression == CompressionMode.STORAGE:
+            super().__init__(path, compression)  # rosbags' refusal
+        self.path = path / f'{path.name}.db3'
+        self.conn = _ApswConnection(f'file:{self.path}')
+        self.conn.executescript(self.SQLITE_SCHEMA)
+        self.cursor = self.conn.cursor()
+
+
+def _connect(path: Path, scratch: bool) -> Any:
+    """A connection to the SQLite database ``path`` as ``BagWriter`` writes it."""
+    return _ApswConnection(f'file:{path}') if scratch else sqlite3.connect(f'file:{path}', uri=True)
+
+
 class BagWriter:
     """A rosbag2 bag being written; use as a context manager (closes on exit).
 
@@ -90,12 +161,13 @@ class BagWriter:
         self._types: dict[str, str] = {}
         self._conns: dict[str, Any] = {}
         self._writer = Writer(self.path, version=BAG_VERSION, storage_plugin=StoragePlugin[STORAGES[storage].plugin])
-        if not durable:  # the schema too goes in without fsync calls
-            self._writer.STORAGE_PLUGINS = {**Writer.STORAGE_PLUGINS, StoragePlugin.SQLITE3: _UnsyncedSqlite3Writer}
-        self._writer.open()
-        self._open = True
         self.durable = durable
         self.scratch = scratch and not durable
+        if not durable:  # the schema too goes in without fsync calls
+            plugin = _ScratchSqlite3Writer if self.scratch else _UnsyncedSqlite3Writer
+            self._writer.STORAGE_PLUGINS = {**Writer.STORAGE_PLUGINS, StoragePlugin.SQLITE3: plugin}
+        self._writer.open()
+        self._open = True
         self._pragmas()
 
     def _pragmas(self) -> None:
@@ -286,7 +358,7 @@ class BagWriter:
             src.close()
         storage.conn.close()
         shutil.copyfile(path, dst)
-        storage.conn = sqlite3.connect(f'file:{dst}', uri=True)
+        storage.conn = _connect(dst, self.scratch)
         storage.cursor = storage.conn.cursor()
         self._pragmas()
         conn = storage.conn

@@ -33,7 +33,6 @@ from pathlib import Path
 from typing import Any, Optional
 
 import numpy as np
-import yaml
 
 from wimu_ros.core import shimmer, yamlfile
 from wimu_ros.core.frames import G0
@@ -774,7 +773,7 @@ def load(path) -> Calibration:
 
 def save(cal: Calibration, path) -> Path:
     """Write atomically (``yamlfile.write_atomic``)."""
-    return yamlfile.write_atomic(path, yaml.safe_dump(cal.to_dict(), sort_keys=False, default_flow_style=None))
+    return yamlfile.write_atomic(path, yamlfile.dump(cal.to_dict()))
 
 
 def require_device_domain(cal: Calibration, source: str = 'calibration file') -> None:

@@ -33,7 +33,6 @@ from pathlib import Path
 from typing import Any, Iterable
 
 import numpy as np
-import yaml
 
 from .types import PACKET_MOD, AmPacket, PacketError, RawSample
 
@@ -266,6 +265,7 @@ class PacketDecoder:
             raise LayoutError(f'{path}: cannot read layout file ({exc.strerror})') from None
         except UnicodeDecodeError as exc:
             raise LayoutError(f'{path}: not a text file (byte {exc.start} is not UTF-8)') from None
+        import yaml  # here, not at import: most users of this module read no layout file
         try:
             parsed = yaml.safe_load(text)
         except yaml.YAMLError as exc:

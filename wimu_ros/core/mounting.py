@@ -99,7 +99,6 @@ from pathlib import Path
 from typing import Any, Mapping, Optional, Sequence
 
 import numpy as np
-import yaml
 
 from . import chain as chain_mod
 from . import yamlfile
@@ -672,7 +671,7 @@ def save(mounting: Mounting, path) -> Path:
         if kept:
             data['joint_axes'] = {j.name: j.to_dict() for j in kept}
     return yamlfile.write_atomic(path, '# wimu_ros sensor mounting alignment (R_segment = R_sensor * quaternion)\n'
-                                 + yaml.safe_dump(data, sort_keys=False, default_flow_style=None))
+                                 + yamlfile.dump(data))
 
 
 def _fail(path: str, fld: str, msg: str) -> MountingError:
@@ -811,4 +810,4 @@ def save_joint_axes(path, entries: Sequence[JointAxes]) -> Path:
         axes[e.name] = e.to_dict()
     data['joint_axes'] = axes
     return yamlfile.write_atomic(path, '# wimu_ros sensor mounting alignment (R_segment = R_sensor * quaternion)\n'
-                                 + yaml.safe_dump(data, sort_keys=False, default_flow_style=None))
+                                 + yamlfile.dump(data))

@@ -6,7 +6,8 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-import yaml
+# PyYAML is imported where a file is read or written, not with this module: a command that
+# reads none (``wimu process`` without calibration or mounting files) does not pay for it
 
 
 def write_atomic(path, text: str) -> Path:
@@ -38,6 +39,12 @@ def write_atomic(path, text: str) -> Path:
     return path
 
 
+def dump(data: Any) -> str:
+    """``data`` as the package's YAML files hold it (block style for mappings, flow for lists)."""
+    import yaml
+    return yaml.safe_dump(data, sort_keys=False, default_flow_style=None)
+
+
 def ensure_folder(folder, create: bool = True) -> Path:
     """``folder`` as an output folder: its parent must exist (no folders made from the root
     up on a typo); the folder itself is made when ``create``. Raises FileNotFoundError."""
@@ -54,6 +61,7 @@ def ensure_folder(folder, create: bool = True) -> Path:
 def read(path, error: type[Exception]) -> Any:
     """The parsed YAML of ``path``; ``error`` (naming the file, and line and column
     of a syntax error) when it cannot be read or parsed."""
+    import yaml
     path = str(path)
     try:
         with open(path, encoding='utf-8') as fh:
