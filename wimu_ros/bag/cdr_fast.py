@@ -32,7 +32,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from wimu_ros.bag.typestore import typestore
+from wimu_ros.bag.typestore import store_for, typestore
 
 CDR_LE = b'\x00\x01\x00\x00'
 _SIZES = {'bool': 1, 'byte': 1, 'char': 1, 'int8': 1, 'uint8': 1, 'int16': 2, 'uint16': 2,
@@ -80,7 +80,7 @@ class _Walk:
         self.counts: list[int] = []
         self.take_string = take_string
         self.take_count = take_count
-        self.fielddefs = typestore().fielddefs
+        self.fielddefs: dict[str, Any] | None = None  # the store of the first message's type
 
     def align(self, size: int) -> None:
         self.pos = (self.pos + size - 1) & -size
@@ -111,6 +111,8 @@ class _Walk:
         return n
 
     def message(self, msgtype: str, prefix: str) -> None:
+        if self.fielddefs is None:
+            self.fielddefs = store_for(msgtype).fielddefs
         if msgtype not in self.fielddefs:
             raise Unsupported(f'type {msgtype} is not in the type store')
         for name, desc in self.fielddefs[msgtype][1]:

@@ -10,6 +10,7 @@ import os
 from functools import lru_cache
 from pathlib import Path
 
+from rosbags.interfaces import Nodetype as T
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
 
@@ -47,7 +48,10 @@ def typestore() -> Typestore:
 
     Raises ValueError naming the file when a .msg definition does not parse.
     """
-    store = get_typestore(Stores.ROS2_JAZZY)
+    return _with_custom(get_typestore(Stores.ROS2_JAZZY))
+
+
+def _with_custom(store: Typestore) -> Typestore:
     for name, path in custom_msg_files().items():
         try:
             types = get_types_from_msg(path.read_text(encoding='utf-8'), name)
@@ -55,6 +59,113 @@ def typestore() -> Typestore:
             raise ValueError(f'{path}: cannot parse message definition: {exc}') from exc
         store.register(types)
     return store
+
+
+COMMON_FIELDDEFS = {
+    'builtin_interfaces/msg/Time': ([], [
+        ('sec', (T.BASE, ('int32', 0))),
+        ('nanosec', (T.BASE, ('uint32', 0))),
+    ]),
+    'diagnostic_msgs/msg/DiagnosticArray': ([], [
+        ('header', (T.NAME, 'std_msgs/msg/Header')),
+        ('status', (T.SEQUENCE, ((T.NAME, 'diagnostic_msgs/msg/DiagnosticStatus'), 0))),
+    ]),
+    'diagnostic_msgs/msg/DiagnosticStatus': ([('OK', 'byte', 0), ('WARN', 'byte', 1), ('ERROR', 'byte', 2), ('STALE', 'byte', 3)], [
+        ('level', (T.BASE, ('byte', 0))),
+        ('name', (T.BASE, ('string', 0))),
+        ('message', (T.BASE, ('string', 0))),
+        ('hardware_id', (T.BASE, ('string', 0))),
+        ('values', (T.SEQUENCE, ((T.NAME, 'diagnostic_msgs/msg/KeyValue'), 0))),
+    ]),
+    'diagnostic_msgs/msg/KeyValue': ([], [
+        ('key', (T.BASE, ('string', 0))),
+        ('value', (T.BASE, ('string', 0))),
+    ]),
+    'geometry_msgs/msg/Quaternion': ([], [
+        ('x', (T.BASE, ('float64', 0))),
+        ('y', (T.BASE, ('float64', 0))),
+        ('z', (T.BASE, ('float64', 0))),
+        ('w', (T.BASE, ('float64', 0))),
+    ]),
+    'geometry_msgs/msg/Vector3': ([], [
+        ('x', (T.BASE, ('float64', 0))),
+        ('y', (T.BASE, ('float64', 0))),
+        ('z', (T.BASE, ('float64', 0))),
+    ]),
+    'geometry_msgs/msg/Vector3Stamped': ([], [
+        ('header', (T.NAME, 'std_msgs/msg/Header')),
+        ('vector', (T.NAME, 'geometry_msgs/msg/Vector3')),
+    ]),
+    'rosgraph_msgs/msg/Clock': ([], [
+        ('clock', (T.NAME, 'builtin_interfaces/msg/Time')),
+    ]),
+    'sensor_msgs/msg/Imu': ([], [
+        ('header', (T.NAME, 'std_msgs/msg/Header')),
+        ('orientation', (T.NAME, 'geometry_msgs/msg/Quaternion')),
+        ('orientation_covariance', (T.ARRAY, ((T.BASE, ('float64', 0)), 9))),
+        ('angular_velocity', (T.NAME, 'geometry_msgs/msg/Vector3')),
+        ('angular_velocity_covariance', (T.ARRAY, ((T.BASE, ('float64', 0)), 9))),
+        ('linear_acceleration', (T.NAME, 'geometry_msgs/msg/Vector3')),
+        ('linear_acceleration_covariance', (T.ARRAY, ((T.BASE, ('float64', 0)), 9))),
+    ]),
+    'sensor_msgs/msg/JointState': ([], [
+        ('header', (T.NAME, 'std_msgs/msg/Header')),
+        ('name', (T.SEQUENCE, ((T.BASE, ('string', 0)), 0))),
+        ('position', (T.SEQUENCE, ((T.BASE, ('float64', 0)), 0))),
+        ('velocity', (T.SEQUENCE, ((T.BASE, ('float64', 0)), 0))),
+        ('effort', (T.SEQUENCE, ((T.BASE, ('float64', 0)), 0))),
+    ]),
+    'sensor_msgs/msg/MagneticField': ([], [
+        ('header', (T.NAME, 'std_msgs/msg/Header')),
+        ('magnetic_field', (T.NAME, 'geometry_msgs/msg/Vector3')),
+        ('magnetic_field_covariance', (T.ARRAY, ((T.BASE, ('float64', 0)), 9))),
+    ]),
+    'std_msgs/msg/Header': ([], [
+        ('stamp', (T.NAME, 'builtin_interfaces/msg/Time')),
+        ('frame_id', (T.BASE, ('string', 0))),
+    ]),
+    'std_msgs/msg/String': ([], [
+        ('data', (T.BASE, ('string', 0))),
+    ]),
+}
+"""The ROS 2 Jazzy types the bag tools write and read most (the sensor, orientation, joint
+and diagnostics messages, with the types they hold), field by field as rosbags' Jazzy
+store has them (test_typestore compares them): ``common_typestore`` holds these alone."""
+
+
+@lru_cache(maxsize=1)
+def common_typestore() -> Typestore:
+    """A type store of ``COMMON_FIELDDEFS`` and wimu_ros's own types only: built in a few
+    milliseconds, where ``typestore()`` imports rosbags' store modules of every distro back to
+    the first (0.05-0.1 s of CPU, a few per cent of ``wimu process`` on an hour's bag)."""
+    store = Typestore()
+    store.register(COMMON_FIELDDEFS)
+    return _with_custom(store)
+
+
+def _known(store: Typestore, msgtype: str) -> bool:
+    """True when ``store`` defines ``msgtype`` and every type it holds."""
+    todo, seen = [msgtype], set()
+    while todo:
+        name = todo.pop()
+        if name in seen:
+            continue
+        seen.add(name)
+        if name not in store.fielddefs:
+            return False
+        for _, desc in store.fielddefs[name][1]:
+            while desc[0] in (T.ARRAY, T.SEQUENCE):
+                desc = desc[1][0]
+            if desc[0] == T.NAME:
+                todo.append(desc[1])
+    return True
+
+
+def store_for(msgtype: str) -> Typestore:
+    """``common_typestore()`` when it defines ``msgtype`` whole (the same definitions, message
+    definition text, hash and CDR as ``typestore()``'s), else ``typestore()``."""
+    common = common_typestore()
+    return common if _known(common, msgtype) else typestore()
 
 
 def has_type(name: str) -> bool:

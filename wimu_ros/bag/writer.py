@@ -34,7 +34,7 @@ from rosbags.rosbag2.writer import WriterError
 from wimu_ros.bag.cdr_fast import diagnostic_array as diagnostic_array_cdr  # noqa: F401 (wimu process)
 from wimu_ros.bag.cdr_fast import split_stamp
 from wimu_ros.bag.storages import STORAGES
-from wimu_ros.bag.typestore import WIMU_PACKET, has_type, typestore
+from wimu_ros.bag.typestore import WIMU_PACKET, has_type, store_for, typestore
 from wimu_ros.core.types import COV_NOT_PROVIDED, COV_ZERO, AmPacket, RawSample, stamp_to_ns
 
 BAG_VERSION = 8
@@ -192,7 +192,7 @@ class BagWriter:
             if known != msgtype:
                 raise ValueError(f'topic {topic}: type {msgtype} but already written as {known}')
             return
-        store = typestore()
+        store = store_for(msgtype)
         if msgtype not in store.fielddefs:
             raise KeyError(f'topic {topic}: message type {msgtype} is not in the type store')
         try:
