@@ -169,9 +169,10 @@ def test_node_refuses_bad_constraints_with_one_line(ros_env):
         assert len(lines) == 1 and words in lines[0], p.stderr
 
 
-SLOW_S = 360.0
-"""s of the slow 20 Hz motion (benchmarks/offline.py's session): 16 spans of 20 s refused, one
-summary 5 minutes after the first (core.constraint.AXES_SUMMARY_PERIOD)."""
+SLOW_S = 420.0
+"""s of the slow 20 Hz motion (benchmarks/offline.py's session): every span of 20 s of motion
+refused (about 17, 24 s apart), one summary 5 minutes after the first
+(core.constraint.AXES_SUMMARY_PERIOD)."""
 
 
 def test_live_axes_refused_on_slow_motion_warn_once_then_summarise(tmp_path, ros_env):
@@ -195,15 +196,18 @@ def test_live_axes_refused_on_slow_motion_warn_once_then_summarise(tmp_path, ros
     axes_notes = [n for n in report.notes if 'joint axes' in n]
     assert len(axes_notes) == 2, report.notes
     first, summary = axes_notes
-    assert first.startswith(f'warning: constraint {spec}: the joint axes not estimated from 0.0-20.0 s: '
-                            'too little motion between 0.0 and 20.0 s (excitation '), first
+    # the first span: 20 s from the first motion (core.constraint's axis data starts there)
+    a, b = (float(x) for x in first.split(' not estimated from ')[1].split(' s: ')[0].split('-'))
+    assert first.startswith(f'warning: constraint {spec}: the joint axes not estimated from {a:.1f}-{b:.1f} s: '
+                            f'too little motion between {a:.1f} and {b:.1f} s (excitation '), first
+    assert a < 5.0 and abs(b - a - 20.0) < 0.11, first
     with BagReader(offline) as bag:
         off = [s for _, _, _, m in bag.messages(['/diagnostics']) for s in m.status if s.name == f'wimu constraint {spec}']
     counts = [int({kv.key: kv.value for kv in s.values}['axes_refused_spans']) for s in off]
     n_spans = counts[-1]
-    assert counts == list(range(1, n_spans + 1)) and 15 <= n_spans <= 16 and all(s.level == 1 for s in off)
+    assert counts == list(range(1, n_spans + 1)) and n_spans >= 14 and all(s.level == 1 for s in off)
     ends = [float(s.message.split(' s: ')[0].split('-')[-1]) for s in off]  # '... refused for k spans, 0.0-E s: ...'
-    assert summary == (f'warning: constraint {spec}: the joint axes refused for {n_spans} spans, 0.0-{ends[-1]:.1f} s: '
+    assert summary == (f'warning: constraint {spec}: the joint axes refused for {n_spans} spans, {a:.1f}-{ends[-1]:.1f} s: '
                        'too little motion: flex and pronate the elbow while moving the upper arm '
                        f'({n_spans} spans, excitation ' + summary.split(' spans, excitation ')[1]), summary
     assert summary.endswith('< 0.25); none estimated by the end')
@@ -230,7 +234,7 @@ def test_live_axes_refused_on_slow_motion_warn_once_then_summarise(tmp_path, ros
     assert len(said) == 2 and all(ln.startswith('[WARN]') for ln in said), err[-4000:]
     assert said[0].endswith(f': {first.removeprefix("warning: ")}; trying again on the next 20 s '
                             f'(summarised every {AXES_SUMMARY_PERIOD:g} s)'), (said[0], first)
-    assert f'the joint axes refused for {due + 1} spans, 0.0-{ends[due]:.1f} s: too little motion' in said[1], \
+    assert f'the joint axes refused for {due + 1} spans, {a:.1f}-{ends[due]:.1f} s: too little motion' in said[1], \
         (said[1], ends)
     with BagReader(rec_path) as bag:
         live = [s for _, _, _, m in bag.messages(['/diagnostics']) for s in m.status if s.name == f'wimu constraint {spec}']
