@@ -205,18 +205,27 @@ def _start(args, env):
                             stderr=subprocess.PIPE, text=True)
 
 
-def _stop(procs):
+def _stop(procs, timeout: float = 30.0):
     for p in procs:
         if p.poll() is None:
             p.send_signal(signal.SIGINT)
     out = []
     for p in procs:
         try:
-            out.append(p.communicate(timeout=30))
+            out.append(p.communicate(timeout=timeout))
         except subprocess.TimeoutExpired:
             p.kill()
             out.append(p.communicate())
     return out
+
+
+def _stop_all(nodes, rec, tmp_path: Path) -> tuple[str, str]:
+    """The recorder stopped first (its bag closed), then the nodes; the orientation node's and
+    the joint_angles node's stderr (the former also in orientation.log)."""
+    _stop([rec], 60.0)
+    (_, o_err), (_, j_err) = _stop(nodes)
+    (tmp_path / 'orientation.log').write_text(o_err)
+    return o_err, j_err
 
 
 def _imu_data(path: Path, prefix: str):
@@ -235,6 +244,16 @@ def _joints(path: Path):
 def _raw_stamps(path: Path, topic: str) -> np.ndarray:
     with BagReader(path) as bag:
         return np.array([wr.stamp_ns(m.header) for _, _, _, m in bag.messages([topic])], np.int64)
+
+
+def _process(bag: Path, out: Path) -> subprocess.CompletedProcess:
+    """`wimu process` of ``bag`` with the live nodes' settings (fused, A and B, the joint merge)."""
+    r = subprocess.run([sys.executable, '-m', 'wimu_ros.cli', 'process', str(bag), str(out),
+                        '--method', 'fused', '--rate', str(RATE), '--prefix', PA, '--prefix', PB,
+                        '--shoulder-sensor', 'a', '--elbow-sensor', 'b', '--max-skew', str(SKEW)],
+                       capture_output=True, text=True, timeout=600, cwd=str(REPO))
+    assert r.returncode == 0, r.stderr
+    return r
 
 
 def test_other_lab_imus_live_equal_wimu_process(tmp_path, ros_env):
@@ -278,18 +297,10 @@ def test_other_lab_imus_live_equal_wimu_process(tmp_path, ros_env):
         wait_recorded(rec_path, {f'{PA}/imu/data': least, f'{PB}/imu/data': least, '/arm/joint_states': least},
                       quiet=5.0, alive=lambda: rec.poll() is None)
         time.sleep(2.5)  # two more /diagnostics after the last sample
-        rec.send_signal(signal.SIGINT)
-        rec.communicate(timeout=60)
     finally:
-        (_, o_err), (_, j_err) = _stop(nodes)
-        _stop([rec])
-        (tmp_path / 'orientation.log').write_text(o_err)
+        o_err, j_err = _stop_all(nodes, rec, tmp_path)
     offline = tmp_path / 'offline.bag'
-    r = subprocess.run([sys.executable, '-m', 'wimu_ros.cli', 'process', str(rec_path), str(offline),
-                        '--method', 'fused', '--rate', str(RATE), '--prefix', PA, '--prefix', PB,
-                        '--shoulder-sensor', 'a', '--elbow-sensor', 'b', '--max-skew', str(SKEW)],
-                       capture_output=True, text=True, timeout=600, cwd=str(REPO))
-    assert r.returncode == 0, r.stderr
+    r = _process(rec_path, offline)
     off_warn = [ln.split('warning: ', 1)[1] for ln in r.stderr.splitlines() if 'warning: ' in ln]
     live_warn = [ln.split(']: ', 1)[1] for ln in o_err.splitlines() if '[WARN]' in ln and ']: ' in ln]
     # units: word for word
@@ -348,4 +359,101 @@ def test_other_lab_imus_live_equal_wimu_process(tmp_path, ros_env):
     assert abs(shift - (time.time() - BOOT)) < 600 and abs(shift - float(oc[0].group(3))) < SKEW
     assert 'microtesla' in b[1] and 'a clock of its own' in b[1] and 'not finite' in b[1]
     assert math.isfinite(float(a[2]['clock_offset_s']))
+    assert '[WARN]' not in j_err and 'Traceback' not in o_err + j_err, (o_err, j_err)
+
+
+HOUR_AGO_S = 3600.0
+"""s: the replayed recording's age: its header stamps and log times this far in the past."""
+
+
+def _hour_old_recording(path: Path, ch) -> int:
+    """Another lab's two host-stamped IMUs recorded an hour ago (header stamps on the host
+    clock, log times 2-3 ms after them): mag then data_raw per sample, B first. Returns the
+    first stamp (ns)."""
+    t0 = time.time_ns() - int(HOUR_AGO_S * 1e9)
+    period = int(round(1e9 / RATE))
+    with wr.BagWriter(path) as bag:
+        for k in range(len(ch.t)):
+            at = t0 + k * period
+            for s in ('b', 'a'):
+                p = f'/lab/{s}'
+                bag.write(f'{p}/imu/mag', wr.MAG, at + 2_000_000,
+                          wr.mag_msg(at, f'imu_{s}', getattr(ch, f'mag_{s}')[k]))
+                bag.write(f'{p}/imu/data_raw', wr.IMU, at + 2_500_000 + 100_000 * (s == 'a'),
+                          wr.imu_msg(at, f'imu_{s}', getattr(ch, f'acc_{s}')[k], getattr(ch, f'gyr_{s}')[k]))
+    return t0
+
+
+@pytest.mark.parametrize('sim_time', [True, False], ids=['use_sim_time', 'system_time'])
+def test_replay_with_clock_and_use_sim_time_keeps_the_recordings_times(tmp_path, ros_env, sim_time):
+    """A recording of another lab's two host-stamped IMUs made an hour ago, replayed by `wimu
+    play --clock` into the orientation (``prefixes``, fused) and joint_angles nodes, each in
+    its own process, recorded by `wimu record`. With use_sim_time:=true the node's receive
+    times are the replay's /clock (the bag's log times, what `wimu process` decides on):
+    every imu/data and joint stamp is the recording's own, no clock WARN, and orientations
+    and joints equal `wimu process` of the same bag to 1e-9 rad. Without use_sim_time the
+    receive times are the system's: both sensors' stamps moved by about an hour (the same
+    shift, one clock), and the WARN of each says the replay wants --clock and use_sim_time."""
+    ch = sc.make_chain('hinge', duration=10.0, rate_hz=RATE, seed=5, axis_a=(0.2, 0.9, 0.3), axis_b=(-0.4, 0.8, 0.1))
+    n = len(ch.t)
+    bag = tmp_path / 'hour_old.bag'
+    t0 = _hour_old_recording(bag, ch)
+    sim = ['-p', f'use_sim_time:={str(sim_time).lower()}']
+    orient = ['-m', 'wimu_ros.nodes.orientation', '--ros-args', '-p', f'prefixes:=["{PA}","{PB}"]',
+              '-p', 'method:=fused', '-p', f'rate_hz:={RATE}', *sim]
+    joints = ['-m', 'wimu_ros.nodes.joint_angles', '--ros-args', '-p', 'namespace:=/lab', '-p', 'shoulder_sensor:=a',
+              '-p', 'elbow_sensor:=b', '-p', 'method:=fused', '-p', f'max_skew:={SKEW}', *sim]
+    rec_path = tmp_path / 'live.bag'
+    nodes = [_start(orient, ros_env), _start(joints, ros_env)]
+    rec = _start(['-m', 'wimu_ros.cli', 'record', str(rec_path), '--topics', '/lab/*/imu/data', '/arm/joint_states'],
+                 ros_env)
+    played_at = None
+    try:
+        wait_recording(rec, {f'{p}/imu/data' for p in (PA, PB)} | {'/arm/joint_states'})
+        played_at = time.time_ns()
+        play = subprocess.run([sys.executable, '-m', 'wimu_ros.cli', 'play', str(bag), '--clock',
+                               '--wait-for-subscribers', '120'], env=ros_env, cwd=str(REPO),
+                              capture_output=True, text=True, timeout=300)
+        assert play.returncode == 0 and 'short of' not in play.stderr, play.stderr
+        wait_recorded(rec_path, {f'{PA}/imu/data': n, f'{PB}/imu/data': n, '/arm/joint_states': n - 5},
+                      quiet=5.0, alive=lambda: rec.poll() is None)
+    finally:
+        o_err, j_err = _stop_all(nodes, rec, tmp_path)
+    offline = tmp_path / 'offline.bag'
+    r = _process(bag, offline)
+    assert 'a clock of its own' not in r.stderr, r.stderr  # the log times: host-stamped, nothing moved offline
+    raw = _raw_stamps(bag, f'{PA}/imu/data_raw')
+    assert len(raw) == n and raw[0] == t0
+    live_warn = [ln.split(']: ', 1)[1] for ln in o_err.splitlines() if '[WARN]' in ln and ']: ' in ln]
+    shifts = []
+    for p in (PA, PB):
+        sl, ql, cl = _imu_data(rec_path, p)
+        so, qo, co = _imu_data(offline, p)
+        assert len(sl) == len(so) == n, (p, len(sl), len(so))
+        assert np.array_equal(so, raw)
+        np.testing.assert_allclose(ql, qo, rtol=0, atol=1e-9)
+        assert np.all(np.isfinite(ql)) and np.array_equal(cl, co)
+        assert len(set((sl - raw).tolist())) == 1  # one shift for the whole 10 s
+        shifts.append(int(sl[0] - raw[0]))
+    jl_t, jl = _joints(rec_path)
+    jo_t, jo = _joints(offline)
+    assert len(jl) == len(jo) >= n - 5
+    np.testing.assert_allclose(jl, jo, rtol=0, atol=1e-9)
+    assert np.all(np.isfinite(jl))
+    clock_warn = [w for w in live_warn if 'a clock of its own' in w]
+    if sim_time:
+        assert shifts == [0, 0] and np.array_equal(jl_t, jo_t), (shifts, o_err)
+        assert not clock_warn and not any('receive' in w for w in live_warn), o_err
+    else:
+        # moved onto the system clock: by the recording's age and the wait before the play
+        assert shifts[0] == shifts[1], shifts
+        lo, hi = (played_at - t0) * 1e-9, (time.time_ns() - t0) * 1e-9
+        assert lo - 1.0 < shifts[0] * 1e-9 < hi, (shifts, lo, hi)
+        assert shifts[0] * 1e-9 > HOUR_AGO_S and np.array_equal(jl_t - jo_t, np.full(len(jl_t), shifts[0]))
+        assert [w.split(':')[0] for w in clock_warn] == [f'{PB}/imu/data_raw', f'{PA}/imu/data_raw'] or \
+            [w.split(':')[0] for w in clock_warn] == [f'{PA}/imu/data_raw', f'{PB}/imu/data_raw'], o_err
+        for w in clock_warn:
+            assert w.endswith('; if this is a replay, play it with --clock (wimu play or ros2 bag play) and run '
+                              "the nodes with use_sim_time:=true to keep the recording's times"), w
+        assert sum('(the same clock)' in w for w in clock_warn) == 1, clock_warn
     assert '[WARN]' not in j_err and 'Traceback' not in o_err + j_err, (o_err, j_err)

@@ -18,8 +18,9 @@ filter needs its sample time), then go out together.
 Input checks, as ``wimu process`` (README "Other IMUs live"): units and NaN/inf
 samples (core.units.SampleCheck: one WARN per topic and field, such samples dropped);
 a ``prefixes`` sensor stamping on a clock of its own is moved onto the receive clock
-(core.clocks.ClockFeed on each message's received_timestamp; its first second waits
-for the decision; imu/data and rpy carry the moved stamps). With ``prefixes`` or a
+(core.clocks.ClockFeed on each message's received_timestamp, or with use_sim_time the
+ROS clock, a replay's /clock; its first second waits for the decision; imu/data and rpy
+carry the moved stamps). With ``prefixes`` or a
 constraint, /diagnostics has a ``wimu input <prefix>`` status per sensor.
 The maths is wimu_ros.core.orientation; this node only pairs and publishes.
 """
@@ -56,6 +57,10 @@ PACE_BURST = 250
 ``max_queue`` samples, the fused filter's first window); a larger one (the start hold) is paced."""
 PACE_CLOSE_WAIT = 5.0
 """s: at shutdown the backlog goes out paced for at most its time at the pace and this long."""
+
+REPLAY_HINT = ('; if this is a replay, play it with --clock (wimu play or ros2 bag play) and run the nodes '
+               'with use_sim_time:=true to keep the recording\'s times')
+"""Said after a clock decision without use_sim_time: receive times on the system clock."""
 
 COV_ORIENTATION_T = tuple(COV_ORIENTATION.tolist())
 COV_NOT_PROVIDED_T = tuple(COV_NOT_PROVIDED.tolist())
@@ -147,7 +152,7 @@ class SensorTrack:
             imu_cb = self.on_imu
             if not wimu_sensor:  # the WIMU driver stamps its sensors on the host's clock itself
                 self.clock = ClockFeed(node.clocks, f'{self.where}/imu/data_raw')
-                imu_cb = with_receive_time(self.on_imu)
+                imu_cb = with_receive_time(self.on_imu, node.get_clock() if node.sim_time else None)
             node.create_subscription(Imu, f'{prefix}/imu/data_raw', imu_cb, QOS, raw=True)
             node.create_subscription(MagneticField, f'{prefix}/imu/mag', self.on_mag, QOS, raw=True)
         # the readers' offsets for the frame_id the driver gives this sensor (its name), made
@@ -345,6 +350,8 @@ class OrientationNode(Node):
         self.lock = threading.Lock()  # lab: samples in the driver's link thread, diagnostics here
         self.clocks = ClockAligner()  # the sensors' clocks (core.clocks), shared: sensors on one clock
         self._clock_notes_said = 0
+        self.sim_time = bool(self.get_parameter('use_sim_time').value)
+        """use_sim_time: the receive times are the ROS clock (a replay's /clock), else the system's."""
         cfg = declare_all(self, PARAMS)
         prefixes = [p.rstrip('/') for p in cfg['prefixes'] if p]
         wimu_sensors = not prefixes  # the WIMU driver's sensors, else any REP 145 IMU
@@ -393,6 +400,8 @@ class OrientationNode(Node):
         """The clocks' decision lines not said yet (each sensor's once)."""
         notes = self.clocks.notes[self._clock_notes_said:]
         self._clock_notes_said = len(self.clocks.notes)
+        if not self.sim_time:  # a recording replayed on system time looks like a clock of its own
+            notes = [n + REPLAY_HINT if 'a clock of its own' in n else n for n in notes]
         return notes
 
     def on_direct(self, prefix: str, imu: bytes, mag: bytes | None) -> None:

@@ -134,11 +134,15 @@ def read_raw(raw: bytes, msg_type: Any, reader: Callable[[bytes], Any]) -> Any:
     return got
 
 
-def with_receive_time(callback: Callable[[bytes, int], None]) -> Callable:
+def with_receive_time(callback: Callable[[bytes, int], None], sim_clock: Any = None) -> Callable:
     """A subscription callback getting each message's receive time: ``callback(raw,
     received_ns)``, ``received_ns`` the middleware's ``received_timestamp`` (the system clock
     at reception, what ``wimu record`` writes as a bag's log time; the time now where the
-    middleware gives none).
+    middleware gives none). With ``sim_clock`` (the node's clock, use_sim_time: a replay's
+    /clock) the receive time is that clock at the message's take, one read per message,
+    the time `wimu play --clock` / `ros2 bag play --clock` gives it: the recording's log
+    time, what `wimu process` takes; before the first /clock (the clock at 0) the
+    ``received_timestamp``.
 
     rclpy passes MessageInfo to a callback of two parameters, which it tells by the
     signature; rclpy Jazzy's EventsExecutor then calls it with one argument, the (message,
@@ -147,9 +151,18 @@ def with_receive_time(callback: Callable[[bytes, int], None]) -> Callable:
     import inspect
     import time
 
+    now = sim_clock.now if sim_clock is not None else None
+
     def call(*args):
         raw, info = args if len(args) == 2 else args[0]
         callback(raw, info.get('received_timestamp') or time.time_ns())
+
+    def call_sim(*args):
+        raw, info = args if len(args) == 2 else args[0]
+        callback(raw, now().nanoseconds or info.get('received_timestamp') or time.time_ns())
+
+    if sim_clock is not None:
+        call = call_sim
 
     two = inspect.Parameter.POSITIONAL_ONLY
     call.__signature__ = inspect.Signature([inspect.Parameter('msg', two), inspect.Parameter('info', two)])
