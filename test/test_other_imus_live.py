@@ -151,6 +151,31 @@ def test_a_stalled_receiver_is_still_a_receive_clock():
     assert flat.shift('f', own, np.full(len(t), int(1.7e18))) == 0 and 'no receive clock' in flat.notes[0]
 
 
+def test_receive_time_with_use_sim_time_is_the_ros_clock():
+    """``with_receive_time`` with the node's clock (use_sim_time): the ROS clock's time at the
+    take (a replay's /clock), and the middleware's received_timestamp while that clock is at 0
+    (no /clock yet); without it always the received_timestamp. Both call forms (the Python
+    executors' two arguments, the EventsExecutor's one tuple)."""
+    from rclpy.clock import ROSClock
+    from rclpy.time import Time
+
+    from wimu_ros.nodes.params import with_receive_time
+
+    clock = ROSClock()
+    clock._set_ros_time_is_active(True)  # what use_sim_time:=true does to the node's clock
+    got, plain = [], []
+    sim_cb = with_receive_time(lambda raw, ns: got.append((raw, ns)), clock)
+    sys_cb = with_receive_time(lambda raw, ns: plain.append((raw, ns)))
+    info = {'received_timestamp': 1_797_000_000_123_456_789}
+    sim_cb(b'a', info)
+    sys_cb(b'a', info)
+    clock.set_ros_time_override(Time(nanoseconds=1_797_000_000_000_000_000 - 3600 * 10**9 + 7))
+    sim_cb((b'b', info))
+    sys_cb((b'b', info))
+    assert got == [(b'a', info['received_timestamp']), (b'b', 1_797_000_000_000_000_000 - 3600 * 10**9 + 7)]
+    assert plain == [(b'a', info['received_timestamp']), (b'b', info['received_timestamp'])]
+
+
 # ---- the nodes over DDS --------------------------------------------------------------------
 
 PUBLISHER = r'''
