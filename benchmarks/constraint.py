@@ -27,7 +27,9 @@ span, 10 minutes, 3 and 6 deg RMS soft tissue (scored against the segments), 3 d
 play of the hinge about a second axis, a pendulum in a clean field, a chain /a:/b, /b:/c;
 written as a REP 145 bag and run through ``wimu process --constraint`` (rate measured
 from the stamps), beside 9D VQF per sensor and ``qmt.headingCorrection`` (the published
-method, test-only oracle) on the same VQF 6D quaternions.
+method, test-only oracle) on the same VQF 6D quaternions. Rows ``combined``: ours with
+``--constraint-mode combined``; rows ``start posture known``: every column scored with the
+relative orientation's error over the first second removed (``Condition.start_known``).
 
 Live CPU: the orientation node as its own process, fed a 2 x 100 Hz chain bag
 by ``wimu play`` in real time over DDS, ``method: fused`` without and with
@@ -283,6 +285,13 @@ class Condition:
     clock_ppm: float = 0.0
     """the sensors' clock runs this much fast: the stamps are the sensor's, the motion happens at
     stamp * (1 + ppm 1e-6) (no jitter: stamps from the sensor are periodic)."""
+    mode: str = 'magfree'
+    """ours: ``--constraint-mode`` (``combined``: the magnetometers where the field is clean and
+    the constraint does not see the heading)."""
+    start_known: bool = False
+    """every column scored with the start posture known: the relative orientation's error at the
+    start (its mean over the first second, taken in A's frame: E = R_rel,est R_rel,true^T) removed
+    from every later sample's, as a grader aligning the two segments at a known start does."""
 
 
 CONDITIONS = (
@@ -304,6 +313,12 @@ CONDITIONS = (
     Condition('rigid, play 3 deg in 2nd axis, axes estimated', play_deg=3.0, estimate_axes=True),
     Condition('soft tissue 3 deg, axes estimated', soft_deg=3.0, estimate_axes=True),
     Condition('pendulum, clean field, axes estimated', pendulum=True, estimate_axes=True),
+    Condition('pendulum, clean field, axes estimated, start posture known', pendulum=True, estimate_axes=True,
+              start_known=True),
+    Condition('pendulum, clean field, axes estimated, combined', pendulum=True, estimate_axes=True,
+              mode='combined'),
+    Condition('pendulum, clean field, axes estimated, combined, start posture known', pendulum=True,
+              estimate_axes=True, mode='combined', start_known=True),
     Condition('chain /a:/b, /b:/c, axes estimated', chain3=True, estimate_axes=True),
     # what real recordings have beside: axes 20-40 deg off the sensor's y, a consumer IMU's
     # accelerometer offsets and scale errors, 2 deg/s gyro bias, a disturbed field (only the 9D
@@ -314,9 +329,11 @@ CONDITIONS = (
     *(Condition(f'real traits + soft 3 deg, 200 Hz, 5 min{", axes estimated" if est else ""}', rate_hz=200.0,
                 duration=300.0, soft_deg=3.0, mount_deg=(20.0, 40.0), gyro_bias_deg=2.0, acc_bias=0.3,
                 acc_scale=0.02, field='disturbed', clock_ppm=50.0, seeds=1, estimate_axes=est) for est in (False, True)),
-    Condition('real traits, pendulum, 200 Hz, 3 min, axes estimated', rate_hz=200.0, duration=180.0, pendulum=True,
-              mount_deg=(20.0, 40.0), gyro_bias_deg=2.0, acc_bias=0.3, acc_scale=0.02, clock_ppm=50.0, seeds=2,
-              estimate_axes=True),
+    *(Condition(f'real traits, pendulum, 200 Hz, 3 min, axes estimated{extra}', rate_hz=200.0, duration=180.0,
+                pendulum=True, mount_deg=(20.0, 40.0), gyro_bias_deg=2.0, acc_bias=0.3, acc_scale=0.02, clock_ppm=50.0,
+                seeds=2, estimate_axes=True, **kw)
+      for extra, kw in (('', {}), (', start posture known', {'start_known': True}),
+                        (', combined', {'mode': 'combined'}))),
 )
 FINE_HZ = 1000.0
 """the truth is made on this grid, then sampled at the condition's (irregular) stamps."""
@@ -483,15 +500,22 @@ def _spec(rec: Recording, k: int, estimate: bool = False) -> str:
     return f'{rec.prefixes[k]}:{rec.prefixes[k + 1]}:hinge:{",".join(map(str, ja))}:{",".join(map(str, jb))}'
 
 
+START_S = 1.0
+"""s: the start over which the relative orientation's error is averaged where the start posture is
+known (``Condition.start_known``)."""
+
+
 def _score(rec: Recording, k: int, ta: np.ndarray, qa: np.ndarray, tb: np.ndarray, qb: np.ndarray,
-           skip: float = SKIP_S) -> np.ndarray:
+           skip: float = SKIP_S, start_known: bool = False) -> np.ndarray:
     """Relative orientation error (deg) of joint k (sensor k -> k + 1) at the child's stamps that the
-    parent also has, after ``skip`` s."""
+    parent also has, after ``skip`` s (``start_known``: the error of the first ``START_S`` s removed,
+    ``Condition.start_known``)."""
+    from scipy.spatial.transform import Rotation
     sa = {round(x * 1e6): i for i, x in enumerate(ta.tolist())}
     ia, ib = [], []
     for j, x in enumerate(tb.tolist()):
         i = sa.get(round(x * 1e6))
-        if i is not None and x >= skip:
+        if i is not None and (x >= skip or start_known):
             ia.append(i)
             ib.append(j)
     ia, ib = np.array(ia, int), np.array(ib, int)
@@ -499,12 +523,19 @@ def _score(rec: Recording, k: int, ta: np.ndarray, qa: np.ndarray, tb: np.ndarra
     tb_i = {round(x * 1e6): i for i, x in enumerate(rec.stamps[k + 1].tolist())}
     Ra = rec.truth[k][[ta_i[round(x * 1e6)] for x in ta[ia].tolist()]]
     Rb = rec.truth[k + 1][[tb_i[round(x * 1e6)] for x in tb[ib].tolist()]]
-    return sc.relative_error_deg(Ra, Rb, qa[ia], qb[ib])
+    if not start_known:
+        return sc.relative_error_deg(Ra, Rb, qa[ia], qb[ib])
+    t = tb[ib]
+    rel_est = Rotation.from_quat(qa[ia]).inv() * Rotation.from_quat(qb[ib])
+    E = rel_est * Rotation.from_matrix(np.swapaxes(Ra, 1, 2) @ Rb).inv()  # the error in A's frame
+    E0 = E[t < t[0] + START_S].mean()
+    return np.degrees((E0.inv() * E).magnitude())[t >= skip]
 
 
-def _ours(rec: Recording, work: Path, smooth: bool, estimate: bool = False) -> list[np.ndarray]:
+def _ours(rec: Recording, work: Path, smooth: bool, estimate: bool = False, mode: str = 'magfree',
+          start_known: bool = False) -> list[np.ndarray]:
     """Each joint's errors through ``wimu process --constraint`` (no --rate: measured; ``estimate``:
-    the axes omitted)."""
+    the axes omitted; ``mode``: ``--constraint-mode``; ``start_known``: scored so, ``_score``)."""
     from wimu_ros.bag.processor import ProcessOptions, process
     from test_constraint_process import orientations
     src, out = work / 'in.bag', work / ('smooth.bag' if smooth else 'causal.bag')
@@ -512,11 +543,11 @@ def _ours(rec: Recording, work: Path, smooth: bool, estimate: bool = False) -> l
         _write_bag(src, rec)
     process(src, out, ProcessOptions(method='fused', fused_preset='default', prefixes=list(rec.prefixes),
                                      constraints=[_spec(rec, k, estimate) for k in range(len(rec.joints))],
-                                     smooth=smooth),
+                                     smooth=smooth, constraint_mode=mode),
             progress=_Quiet())
     got = [orientations(out, p) for p in rec.prefixes]
     got = [(s * 1e-9 - 1000.0, q) for s, q in got]
-    return [_score(rec, k, *got[k], *got[k + 1]) for k in range(len(rec.joints))]
+    return [_score(rec, k, *got[k], *got[k + 1], start_known=start_known) for k in range(len(rec.joints))]
 
 
 def _vqf6d(rec: Recording, k: int, t: np.ndarray, idx: np.ndarray) -> np.ndarray:
@@ -525,7 +556,7 @@ def _vqf6d(rec: Recording, k: int, t: np.ndarray, idx: np.ndarray) -> np.ndarray
     return FusedMethod(preset='default').batch(a, None, g, dts)['quat6d']
 
 
-def _qmt(rec: Recording) -> list[np.ndarray]:
+def _qmt(rec: Recording, start_known: bool = False) -> list[np.ndarray]:
     """Each joint's errors with qmt.headingCorrection on VQF 6D at the stamps both sensors have;
     chains: B in A's frame, then C in B's corrected frame."""
     import qmt
@@ -550,12 +581,12 @@ def _qmt(rec: Recording) -> list[np.ndarray]:
         t_eq = t[0] + np.arange(len(t)) / nominal
         res = qmt.headingCorrection(rec.signals[k][0][ia], gb_p, wxyz(qa), wxyz(qb_p), t_eq, np.asarray(ja), None)
         corr = (Rotation.from_quat(np.asarray(res[0])[:, [1, 2, 3, 0]]) * Rm.inv()).as_quat()
-        out.append(_score(rec, k, t, qa, t, corr))
+        out.append(_score(rec, k, t, qa, t, corr, start_known=start_known))
         prev_corr = (lambda tt, t=t, corr=corr: corr[np.searchsorted(t, tt)])
     return out
 
 
-def _nine(rec: Recording) -> list[np.ndarray]:
+def _nine(rec: Recording, start_known: bool = False) -> list[np.ndarray]:
     out = []
     q = []
     for k in range(len(rec.prefixes)):
@@ -563,7 +594,8 @@ def _nine(rec: Recording) -> list[np.ndarray]:
         g, a, m = rec.signals[k]
         dts = np.diff(np.concatenate([[t[0] - np.median(np.diff(t))], t]))
         q.append(FusedMethod(preset='default').batch(a, m, g, dts)['quat'])
-    return [_score(rec, k, rec.stamps[k], q[k], rec.stamps[k + 1], q[k + 1]) for k in range(len(rec.joints))]
+    return [_score(rec, k, rec.stamps[k], q[k], rec.stamps[k + 1], q[k + 1], start_known=start_known)
+            for k in range(len(rec.joints))]
 
 
 HELDOUT_METHODS = ('9D fused', 'qmt headingCorrection', 'ours (live, causal)', 'ours --smooth')
@@ -581,9 +613,13 @@ def heldout(quick: bool = False, progress=print, only: Optional[str] = None) -> 
             cq = c if not (quick and c.duration > 60) else dataclasses.replace(c, duration=120.0)
             rec = make_recording(cq, seed)
             with tempfile.TemporaryDirectory(prefix='wimu-bench-heldout-') as tmp:
-                for name, fn in (('9D fused', lambda: _nine(rec)), ('qmt headingCorrection', lambda: _qmt(rec)),
-                                 ('ours (live, causal)', lambda: _ours(rec, Path(tmp), False, cq.estimate_axes)),
-                                 ('ours --smooth', lambda: _ours(rec, Path(tmp), True, cq.estimate_axes))):
+                known = cq.start_known
+                for name, fn in (('9D fused', lambda: _nine(rec, known)),
+                                 ('qmt headingCorrection', lambda: _qmt(rec, known)),
+                                 ('ours (live, causal)', lambda: _ours(rec, Path(tmp), False, cq.estimate_axes,
+                                                                        cq.mode, known)),
+                                 ('ours --smooth', lambda: _ours(rec, Path(tmp), True, cq.estimate_axes, cq.mode,
+                                                                 known))):
                     errs[name].append(np.concatenate(fn()))
         rows[c.name] = {m: {'rmse_deg': float(np.sqrt(np.mean(np.concatenate(v) ** 2))),
                             'max_deg': float(np.max(np.concatenate(v)))} for m, v in errs.items()}

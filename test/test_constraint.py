@@ -596,36 +596,117 @@ def _pendulum(duration: float = 50.0, rate: float = 100.0) -> tuple:
     return t, R_a, R_b, out
 
 
-@pytest.mark.parametrize('mode', ['magfree', 'combined'])
-def test_a_pendulum_without_axes_warns_once_with_a_summary_and_never_publishes_nan(mode):
-    """A pendulum with the axes omitted: its frame A hardly turns, so the hinge axis in A is not
-    observable (any axis in A's horizontal plane fits with another heading: excitation 0.06-0.08
-    < 0.25); every 20 s span is refused: the first named, then one summary of both, the child keeps its own 6D
-    heading (magfree; never NaN), and ``combined`` falls back to the clean field's heading."""
+def _pendulum_stage(mode: str, smooth: bool = False, hold: float = 0.0):
+    """The pendulum with the axes omitted through ``OfflineConstraints``: (stage, R_a, R_b,
+    published quaternions of A and B, the batches)."""
     t, R_a, R_b, sig = _pendulum()
     res = {}
     for p, (g, a, m) in zip(('/a', '/b'), sig):
         r = FusedMethod(preset='default').batch(a, m, g, 0.01)
         r.update(stamp=np.round((100.0 + t) * 1e9).astype(np.int64), gyro=g, accel=a, mag=m, dt=np.full(len(t), 0.01))
         res[p] = r
-    stage = cs.OfflineConstraints(['/a:/b:hinge'], ['/a', '/b'], mode)
+    fm = FusedMethod(preset='default')
+    stage = cs.OfflineConstraints(['/a:/b:hinge'], ['/a', '/b'], mode, smooth=smooth,
+                                  settings=cs.Settings(startup_hold=hold), vqf=(fm.vqf_params, fm.gyro_sampling))
     out = _through_stage(stage, res)
     qa, qb = (np.concatenate(out[p]) for p in ('/a', '/b'))
     assert len(qb) == len(t) and np.all(np.isfinite(qa)) and np.all(np.isfinite(qb))
+    return stage, R_a, R_b, qa, qb, res
+
+
+@pytest.mark.parametrize('mode', ['magfree', 'combined'])
+def test_a_pendulum_without_axes_takes_one_axis_in_its_still_frame_from_the_childs(mode):
+    """A pendulum with the axes omitted: its frame A hardly turns (tilt 1.5 deg RMS), so the hinge
+    axis in A is not observable (any axis in A's horizontal plane fits with another heading:
+    excitation 0.06-0.08 < 0.25). B's axis is (B turns about it); A's is taken once from it and
+    the relative heading of the first span (combined: the clean fields' heading difference in the
+    6D frames, then gravity's and the field's parts along the axis; magfree: the refused fit's
+    heading), a warning says so, and it is kept: the relative orientation's error is then
+    constant (the constraint follows the 6D frames' drift), never NaN; in a clean field
+    (combined) A's axis is the true one within 0.5 deg, and the error is small."""
+    stage, R_a, R_b, qa, qb, _ = _pendulum_stage(mode, hold=25.0)
     notes = stage.notes()
-    spans = [n for n in notes if 'the joint axes' in n]  # the first span, then all in one summary
-    assert len(spans) == 2 and spans[0].startswith(
-        'warning: constraint /a:/b:hinge: the joint axes not estimated from 0.0-20.0 s: too little motion '
-        'between 0.0 and 20.0 s (excitation 0.0'), notes
-    assert spans[1].startswith('warning: constraint /a:/b:hinge: the joint axes refused for 2 spans, 0.0-42.0 s: '
-                               'too little motion: move both segments about different axes (2 spans, excitation 0.0')
-    assert spans[1].endswith(' < 0.25); none estimated by the end'), spans
+    assert not [n for n in notes if 'the joint axes not estimated from' in n], notes
+    taken = [n for n in notes if cs.STILL_PARENT_NOTE in n]
+    assert len(taken) == 1 and taken[0].startswith('warning: constraint /a:/b:hinge: axes estimated: A ') \
+        and 'between 0.0 and 20.0 s' in taken[0], notes
+    j = stage.corrector.joints['/b']
+    ja = np.array(j.axis_a)
+    # B's axis in its own frame (R_b = R_a Ry(theta) Rxz(0.4, 1.1): y seen from B), up to its sign
+    jb_true = Rotation.from_euler('xz', [0.4, 1.1]).inv().apply([0.0, 1.0, 0.0])
+    assert math.degrees(math.acos(min(1.0, abs(float(np.dot(j.axis_b, jb_true)))))) < 1.0
     e = sc.relative_error_deg(R_a, R_b, qa, qb)[1000:]
-    if mode == 'magfree':
-        np.testing.assert_array_equal(qb, res['/b']['quat6d'])
-        assert any('no usable estimate of the heading offset' in n for n in notes), notes
-    else:  # the magnetometers' heading offset (a clean field) while the constraint has none
-        assert float(np.sqrt(np.mean(e ** 2))) < 5.0
+    # the error of the relative orientation in A's frame: constant (a heading offset kept)
+    E = Rotation.from_quat(qa).inv() * Rotation.from_quat(qb) * (Rotation.from_matrix(
+        np.swapaxes(R_a, 1, 2) @ R_b)).inv()
+    drift = (E[1000:] * E[1000].inv()).magnitude()
+    assert math.degrees(float(np.sqrt(np.mean(drift ** 2)))) < 2.5, mode  # the causal hinge's own noise
+    assert float(np.std(e)) < 1.0, mode
+    if mode == 'combined':
+        assert "the field's and gravity's parts along the axis" in taken[0], taken
+        assert math.degrees(math.acos(min(1.0, abs(ja[1])))) < 0.5, ja  # A's true axis: y
+        assert float(np.sqrt(np.mean(e ** 2))) < 2.5
+
+
+def test_a_pendulum_whose_axes_are_refused_keeps_the_6d_heading_or_the_clean_field(monkeypatch):
+    """Where A's axis cannot be taken either (here: every parent counts as turning), every 20 s
+    span is refused: the first named, then one summary of both; magfree keeps the child's 6D heading (never NaN),
+    combined the clean field's heading, causal and ``--smooth`` alike (smoothing used no
+    magnetometer where the constraint had no estimate: 20-25 deg before)."""
+    from wimu_ros.core import joint_axes
+    monkeypatch.setattr(joint_axes, 'STILL_PARENT_TILT_DEG', 0.0)
+    for mode, smooth in (('magfree', False), ('combined', False), ('combined', True)):
+        stage, R_a, R_b, qa, qb, res = _pendulum_stage(mode, smooth)
+        notes = stage.notes()
+        spans = [n for n in notes if 'the joint axes' in n]  # the first span, then all in one summary
+        assert len(spans) == 2 and spans[0].startswith(
+            'warning: constraint /a:/b:hinge: the joint axes not estimated from 0.0-20.0 s: too little motion '
+            'between 0.0 and 20.0 s (excitation 0.0'), notes
+        assert spans[1].startswith('warning: constraint /a:/b:hinge: the joint axes refused for 2 spans, 0.0-42.0 s: '
+                                   'too little motion: move both segments about different axes (2 spans, excitation 0.0')
+        assert spans[1].endswith(' < 0.25); none estimated by the end'), spans
+        rmse = float(np.sqrt(np.mean(sc.relative_error_deg(R_a, R_b, qa, qb)[1000:] ** 2)))
+        if mode == 'magfree':
+            np.testing.assert_array_equal(qb, res['/b']['quat6d'])
+            assert any('no usable estimate of the heading offset' in n for n in notes), notes
+            six_d = rmse
+        else:  # the magnetometers' heading offset (a clean field) while the constraint has none:
+            # VQF's 9D relative heading (the pendulum's 9D fused row: 7 deg), not the 6D one's
+            assert rmse < (5.0 if not smooth else 10.0) and rmse < 0.5 * six_d, (smooth, rmse, six_d)
+
+
+def test_combined_smoothing_takes_the_magnetometers_where_the_constraint_is_blind_for_long():
+    """Elbow at rest 15..60 s (the constraint sees nothing): ``--smooth`` in combined mode bridges
+    a blind spell from both sides only within ``fit_span`` of a constraint estimate; beyond, the
+    clean magnetometers' offsets (VQF's offline 9D deltas), as the causal combined mode does."""
+    ch = sc.make_chain('elbow', duration=75.0, seed=3, still=(15.0, 60.0))
+    res = _stage_batches(ch, mag=True)
+    fm = FusedMethod(preset='default')
+    spec = f'/a:/b:elbow:{",".join(map(str, ch.axis_a))}:{",".join(map(str, ch.axis_b))}'
+    stage = cs.OfflineConstraints([spec], ['/a', '/b'], 'combined', smooth=True,
+                                  vqf=(fm.vqf_params, fm.gyro_sampling))
+    out = _through_stage(stage, res)
+    qa, qb = (np.concatenate(out[p]) for p in ('/a', '/b'))
+    j = stage.corrector.joints['/b']
+    tm, dm = (np.array(x) for x in zip(*j.mag_pairs))
+    own = [e for e, src in zip(j.estimates, j.sources) if src == 'constraint']
+    t_own = np.array([e[0] for e in own])
+    t = 100.0 + ch.t
+    far = np.min(np.abs(t[:, None] - t_own[None, :]), axis=1) > cs.Settings().fit_span
+    assert far.sum() > 300  # the middle of the still span
+    # there B is its offline 6D orientation turned by the magnetometers' offset at its stamp (and
+    # the root's 9D heading: combined publishes the root in its north frame)
+    off = {}
+    for p in ('/a', '/b'):
+        off[p] = dict(res[p])
+        cs.offline_orientation(off[p], fm.vqf_params, fm.gyro_sampling, use_mag=True)
+    got = Rotation.from_quat(qb[far]) * Rotation.from_quat(off['/b']['quat6d'][far]).inv()
+    turn = got.as_rotvec()
+    assert np.allclose(turn[:, :2], 0.0, atol=1e-9)
+    want = cs._wrap(np.interp(t[far], tm, np.unwrap(dm)) + off['/a']['mag_delta'][far])
+    assert np.max(np.abs(cs._wrap(turn[:, 2] - want))) < 1e-6
+    rmse = float(np.sqrt(np.mean(sc.relative_error_deg(ch.R_a, ch.R_b, qa, qb)[SKIP:] ** 2)))
+    assert rmse < 3.0
 
 
 @lru_cache(maxsize=None)

@@ -89,6 +89,55 @@ def test_hinge_with_the_parent_still_cannot_see_the_parent_axis():
     assert not e.ok and 'too little motion between 0.0 and 20.0 s' in e.message
 
 
+def _swinging(tilt_rad: float = 0.03, second_axis: float = 0.0, n: int = 2000):
+    """A still (or tilting) frame A and B swinging about A's y: (gyr_b, q_a, q_b, true axis in A, in B)."""
+    t = np.arange(n) / RATE
+    R_a = Rotation.from_rotvec(np.stack([tilt_rad * np.sin(0.7 * t), tilt_rad * np.cos(0.5 * t),
+                                         0.05 * np.sin(0.3 * t)], 1)) * Rotation.from_euler('z', 0.6)
+    M = Rotation.from_euler('xz', [0.4, 1.1])
+    theta = 0.9 * np.sin(2 * np.pi * 0.6 * t)
+    R_b = R_a * Rotation.from_rotvec(theta[:, None] * [0.0, 1.0, 0.0]) \
+        * Rotation.from_rotvec(second_axis * np.sin(2 * np.pi * 0.9 * t)[:, None] * [1.0, 0.0, 0.0]) * M
+    w = (R_b[:-1].inv() * R_b[1:]).as_rotvec() * RATE
+    gyr_b = np.vstack([w[:1], w]) + np.random.default_rng(3).normal(0, 0.005, (n, 3))
+    return gyr_b, R_a.as_quat(), R_b.as_quat(), np.array([0.0, 1.0, 0.0]), M.inv().apply([0.0, 1.0, 0.0])
+
+
+def _readings(q) -> tuple[np.ndarray, np.ndarray]:
+    """Accelerometer (gravity) and field (the Earth's) readings of a sensor whose orientation is q."""
+    R = Rotation.from_quat(q).inv()
+    return R.apply([0.0, 0.0, 9.80665]), R.apply(twoseg.EARTH_FIELD)
+
+
+def test_a_still_parent_takes_its_hinge_axis_from_the_childs_and_the_relative_heading():
+    """A pendulum's frame hardly turns: B's axis comes from B's rates, A's from it and the relative
+    heading given (the frames' own here: exact; 0.2 rad more: A's axis turned by that about A's
+    vertical, so the constraint keeps that heading offset), or with gravity and the field seen by
+    both from their parts along the axis; a tilting parent or a child turning about two axes is
+    refused, saying why."""
+    gyr_b, qa, qb, ja, jb = _swinging()
+    e = jx.hinge_axes_still_parent(gyr_b, qa, qb, 0.0, -jb, t0=5.0, rate_hz=RATE)
+    assert e.ok and 'the parent hardly turns between 5.0 and 25.0 s' in e.message, e.message
+    assert deg(e.axis_b, -jb) < 0.5 and deg(e.axis_a, -ja) < 0.5  # the hint's sign, both alike
+    turned = jx.hinge_axes_still_parent(gyr_b, qa, qb, np.full(len(qa), 0.2), jb, rate_hz=RATE)
+    up = Rotation.from_quat(qa[0]).inv().apply([0.0, 0.0, 1.0])  # A's vertical (A tilts 0-2 deg)
+    assert turned.ok and abs(deg(turned.axis_a, ja) - math.degrees(0.2)) < 1.0
+    assert abs(float(np.dot(np.cross(ja, turned.axis_a), up)) - math.sin(0.2)) < 0.02  # about the vertical
+    # with both sensors' gravity and field: the axis's parts of them, no heading needed (0.1 rad off here)
+    (fa, ma), (fb, mb) = _readings(qa), _readings(qb)
+    inv = jx.hinge_axes_still_parent(gyr_b, qa, qb, 0.1, jb, rate_hz=RATE, acc_a=fa, acc_b=fb, mag_a=ma, mag_b=mb)
+    assert inv.ok and "the field's and gravity's parts along the axis" in inv.message, inv.message
+    assert deg(inv.axis_a, ja) < 0.2
+    # (a heading further off than INVARIANT_AGREE_DEG keeps the heading's choice)
+    far = jx.hinge_axes_still_parent(gyr_b, qa, qb, 0.3, jb, rate_hz=RATE, acc_a=fa, acc_b=fb, mag_a=ma, mag_b=mb)
+    assert 'the relative heading taken as right there' in far.message and deg(far.axis_a, ja) > 15.0
+    for kw, words in (({'tilt_rad': 0.4}, 'not a still parent'),
+                      ({'second_axis': 0.8}, 'does not turn about one axis')):
+        bad = jx.hinge_axes_still_parent(*_swinging(**kw)[:3], rate_hz=RATE)
+        assert not bad.ok and words in bad.message, bad.message
+        assert np.all(np.isfinite(bad.axis_a)) and np.all(np.isfinite(bad.axis_b))
+
+
 def test_bad_rows_are_left_out_and_bad_arguments_raise():
     d = twoseg.make('hinge', 20.0, RATE, seed=0, soft_tissue_deg=0.0)
     ga = d.gyr_a.copy()

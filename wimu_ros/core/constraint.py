@@ -461,6 +461,10 @@ REST_HOLD = 60.0
 """s: the start hold's time (``Settings.startup_hold``) counts from the first motion of a joint whose
 axes are still to be estimated, but from at most this long after the first sample (a recording
 that never moves is not held whole)."""
+STILL_PARENT_NOTE = 'the parent hardly turns'
+"""How the message of axes taken for a still parent (``core.joint_axes.hinge_axes_still_parent``)
+begins its part: ``wimu process`` makes that note a warning."""
+
 HINGE_SIGN_AGREEMENT = 0.5
 """An estimated hinge's B axis is flipped only where its world vertical part runs against A's by
 more than this correlation (-1: opposite, 1: the same)."""
@@ -550,6 +554,11 @@ class AxesRefusals:
         self.said_at = t
         return True
 
+def _axis_row(t: float, raw: tuple) -> tuple:
+    """A row of the axis estimate's data: (t, gyr_a, gyr_b, acc_a, acc_b, q_a, q_b, the two
+    sensors' clean fields (mag_a, mag_b) or None)."""
+    return (t,) + tuple(raw[:6]) + ((raw[6] if len(raw) > 6 else None),)
+
 
 _AXES = itemgetter(1, 2)
 """A window pair's (va, vb)."""
@@ -613,6 +622,9 @@ class JointEstimator:
         self._quick = False
         self.restarts: list[tuple[float, float]] = []
         """(last stamp before, first after) of each dropout of its sensors it started again after."""
+        self.mag_pairs: Optional[list[tuple[float, float]]] = None
+        """(t, magnetometer offset) of every pair whose fields were clean, when kept (a list:
+        ``OfflineConstraints`` smoothing in combined mode; None: not kept)."""
 
     @property
     def has_axes(self) -> bool:
@@ -626,18 +638,19 @@ class JointEstimator:
         return self.sources.count(own) >= n
 
     def _collect_axes(self, t: float, raw: Optional[tuple]) -> None:
-        """Pairs for the axis estimate; once ``axis_time`` s are in, the estimate starts (on
-        the executor, else at once) and takes effect at the first pair stamped ``axis_delay``
-        s after the last one collected (``_take_axes``), pairs until then are not collected."""
+        """Pairs for the axis estimate (rows (t, gyr_a, gyr_b, acc_a, acc_b, q_a, q_b, (mag_a,
+        mag_b) or None), ``_axis_row``); once ``axis_time`` s are in, the estimate starts (on the
+        executor, else at once) and takes effect at the first pair stamped ``axis_delay`` s after
+        the last one collected (``_take_axes``), pairs until then are not collected."""
         if self._axes_job is not None:
             if t >= self._axes_due:
                 self._take_axes()
             elif raw is not None:
-                self._backlog.append((t,) + raw)
+                self._backlog.append(_axis_row(t, raw))
             return
         if raw is None:
             return
-        self._calib.append((t,) + raw)
+        self._calib.append(_axis_row(t, raw))
         if self._moving_from is None:
             if max(math.hypot(*raw[0]), math.hypot(*raw[1])) < AXIS_MOTION_RATE:  # at rest: no axes from it
                 if t - self._calib[0][0] > 2.0 * self.s.axis_time:  # (the last axis_time s of it kept)
@@ -705,6 +718,10 @@ class JointEstimator:
                       t0=rows[0][0] - (rows[0][0] if self.t_origin is None else self.t_origin))
         except Exception as exc:  # the estimator refused this data: try the next span
             return False, None, None, f'axis estimation failed: {exc}', None
+        still = None
+        if not res.ok and self.spec.kind == 'hinge':
+            still = self._still_parent_axes(rows, arr, rate, res)
+            res = still or res
         if res.ok:
             ja, jb = np.asarray(res.axis_a, float), np.asarray(res.axis_b, float)
             if self.spec.kind == 'hinge':
@@ -717,8 +734,37 @@ class JointEstimator:
                     jb = -jb
             axis_a, axis_b = tuple(float(x) for x in ja), tuple(float(x) for x in jb)
             return True, axis_a, axis_b, (f'axes estimated: A {np.round(axis_a, 3).tolist()}, '
-                                          f'B {np.round(axis_b, 3).tolist()} (rms {res.rms_residual:.3g})'), None
+                                          f'B {np.round(axis_b, 3).tolist()} (rms {res.rms_residual:.3g})'
+                                          + (f'; {res.message}' if res.message else '')
+                                          + ('; a constant heading offset may remain' if still else '')), None
         return False, None, None, f'axes not estimated yet: {res.message}', float(res.excitation)
+
+    def _still_parent_axes(self, rows: list, arr: list, rate: float, res: Any) -> Any:
+        """A hinge refused for too little excitation whose parent hardly turns (a pendulum's
+        frame): ``core.joint_axes.hinge_axes_still_parent``, A's axis from B's and the relative
+        heading of these rows (combined: the clean fields' heading difference in the two 6D
+        frames, row by row, their circular mean where a row has none, and then the fields' and
+        gravity's parts along the axis, ``hinge_axes_still_parent``; magnetometer-free, or no
+        clean field: the refused fit's heading offset, which A's slight sway observes weakly:
+        pendulum stand-ins 3-10 deg off, against 15-20 for the 6D frames' own relative heading).
+        One consistent choice, kept (a constant heading offset at most; estimating A's axis again
+        span by span would change the heading each time). None where it does not apply."""
+        from . import joint_axes
+        if res.excitation >= joint_axes.MIN_EXCITATION:
+            return None  # (refused as a misfit: not a hinge)
+        mags = np.array([(np.nan,) * 6 if r[7] is None else tuple(r[7][0]) + tuple(r[7][1]) for r in rows],
+                        dtype=float).reshape(-1, 6)
+        fa, fb = rotate_rows(arr[4], mags[:, :3]), rotate_rows(arr[5], mags[:, 3:])  # the fields in the 6D frames
+        md = _wrap(np.arctan2(fa[:, 1], fa[:, 0]) - np.arctan2(fb[:, 1], fb[:, 0]))  # NaN without both fields
+        fill = float(res.heading_offset)  # the refused fit's own (weakly observed, but not arbitrary)
+        if np.any(np.isfinite(md)):
+            fin = md[np.isfinite(md)]
+            fill = math.atan2(float(np.mean(np.sin(fin))), float(np.mean(np.cos(fin))))
+        delta = np.where(np.isfinite(md), md, fill)
+        alt = joint_axes.hinge_axes_still_parent(arr[1], arr[4], arr[5], delta, res.axis_b, t0=res.t_start,
+                                                 rate_hz=rate, acc_a=arr[2], acc_b=arr[3], mag_a=mags[:, :3],
+                                                 mag_b=mags[:, 3:])
+        return alt if alt.ok else None
 
     def restart(self, t_gone: float, t: float) -> None:
         """A sensor of this joint came back after a dropout (``ChainCorrector``: a gap of more
@@ -749,6 +795,8 @@ class JointEstimator:
         if self.next_take is not None and t < self.next_take - 0.5 / s.data_rate - window:
             self.pairs.clear()  # the clock went back: start the window again
             self.next_take = self.next_est = None
+        if mag_delta is not None and self.mag_pairs is not None:
+            self.mag_pairs.append((t, mag_delta))
         if self.n_good == 0 and mag_delta is not None:
             self.delta = mag_delta  # combined mode: the clean magnetometers until the first estimate
         if not self.has_axes:  # every pair (the sensors' rate) for the axis estimate
@@ -1161,14 +1209,17 @@ class ChainCorrector:
         clean = (self.mode == 'combined' or p in self.mag_prefixes) and check.clean(stamp, q6, mag)
         s = self.s
         loose = check.dev is not None and check.dev[0] <= s.ball_norm_tol and check.dev[1] <= s.ball_dip_tol
-        self.latest[p] = (q6, clean, vd, raw, check.last, loose)
+        self.latest[p] = (q6, clean, vd, raw, check.last, loose, mag if clean and self.mode == 'combined' else None)
         if p not in self.parent:
             return Released(p, stamp, q9 if self.mode == 'combined' else q6, False, payload)
         par = self.latest[self.parent[p]]
         if par is not None and stamp - self.seen[self.parent[p]] <= MAX_GAP:  # no pair with a parent gone
             ok = (loose and par[5]) if self.joints[p].spec.kind == 'ball' else (clean and par[1])
             md = wrap(vd - par[2]) if (ok and self._fields_agree(check.last, par[4])) else None
-            rw = None if raw is None or par[3] is None else (par[3][0], raw[0], par[3][1], raw[1], par[0], q6)
+            rw = None if raw is None or par[3] is None else (
+                par[3][0], raw[0], par[3][1], raw[1], par[0], q6,
+                # both fields where clean and alike (a still parent's axis choice, ``_still_parent_axes``)
+                None if md is None or par[6] is None or self.latest[p][6] is None else (par[6], self.latest[p][6]))
             j = self.joints[p]
             n_est, n_ref, had = len(j.estimates), j.refusals.count, j.axis_a is not None
             j.add(stamp, par[0], q6, md, rw)
@@ -1321,7 +1372,7 @@ class ChainCorrector:
                 check = self.mag_checks[p]
                 loose = check.dev is not None and check.dev[0] <= self.s.ball_norm_tol \
                     and check.dev[1] <= self.s.ball_dip_tol
-                self.latest[p] = (tuple(e[1]), False, float(vd[k]), e[7], check.last, loose)
+                self.latest[p] = (tuple(e[1]), False, float(vd[k]), e[7], check.last, loose, None)
                 self.seen[p] = float(stamps[k])
         quat = q6.copy()
         for c in self.joints:
@@ -1377,6 +1428,29 @@ def smooth_offsets(t_est: np.ndarray, delta: np.ndarray, conf: np.ndarray, t: np
         slope = float(w @ ((x - xm) * y)) / var if var > 0 else 0.0
         sm[i] = float(w @ y) / float(w.sum()) - slope * xm
     return _wrap(np.interp(np.asarray(t, float), te, sm))
+
+
+def _combined_smooth(j: JointEstimator, est: np.ndarray, t: np.ndarray, span: float,
+                     settings: Settings) -> np.ndarray:
+    """Offline combined offsets of a hinge or elbow at times t: the constraint's own good
+    estimates smoothed (``smooth_offsets``) wherever one is within ``fit_span`` s (a shorter
+    blind spell is bridged from both sides), elsewhere the clean magnetometers' offsets of its
+    pairs (``JointEstimator.mag_pairs``, VQF's offline 9D deltas), as the causal combined mode
+    uses them where the constraint has not seen the heading for ``fit_span`` s or never has
+    (axes not known); no clean field either: the constraint's bridge (0 with none)."""
+    src = np.array(j.sources + [''] * (len(est) - len(j.sources)))
+    own = (src == 'constraint') & (est[:, 2] >= settings.min_confidence)
+    out = smooth_offsets(est[own, 0], est[own, 1], est[own, 2], t, span, settings.min_confidence)
+    if not j.mag_pairs:
+        return out
+    tm, dm = (np.array(x, dtype=float) for x in zip(*j.mag_pairs))
+    mag = _wrap(np.interp(t, tm, np.unwrap(dm)))
+    te = est[own, 0]
+    if not len(te):
+        return mag
+    i = np.searchsorted(te, t)
+    near = np.minimum(np.abs(t - te[np.clip(i - 1, 0, len(te) - 1)]), np.abs(t - te[np.clip(i, 0, len(te) - 1)]))
+    return np.where(near <= settings.fit_span, out, mag)
 
 
 def offline_orientation(c: dict, vqf_params: dict, gyro_sampling: str = 'interval',
@@ -1643,6 +1717,10 @@ class OfflineConstraints:
         self.mode, self.rate_hz, self.smooth, self.settings = mode, rate_hz, smooth, settings
         self.corrector = ChainCorrector(self.specs, settings, mode, rate_hz)
         self.corrector.log_diagnostics = True
+        if smooth and mode == 'combined':
+            for j in self.corrector.joints.values():
+                if j.spec.kind in AXIS_KINDS:
+                    j.mag_pairs = []
         self.prefixes = set(self.corrector.prefixes)
         self._kept: dict[str, list[dict]] = {p: [] for p in self.corrector.prefixes}
         self._queued: dict[str, deque] = {p: deque() for p in self.corrector.prefixes}
@@ -1720,6 +1798,7 @@ class OfflineConstraints:
                     (c['gyro'][i].tolist(), c['accel'][i].tolist()) if 'gyro' in c else None)
         cc.flush()
         order = {p: np.array([r[3] for r in rows if r[2] == p], dtype=int) for p in cat}
+        span = 0.5 * self.settings.fit_span
 
         def joint_offset(p: str, t: np.ndarray) -> np.ndarray:
             if p not in cc.parent:
@@ -1727,9 +1806,12 @@ class OfflineConstraints:
                     return np.zeros(len(t))
                 o = order[p]
                 return _wrap(np.interp(t, cat[p]['stamp'][o] * 1e-9, np.unwrap(cat[p]['mag_delta'][o])))
-            est = np.array(cc.joints[p].estimates).reshape(-1, 3)
-            own = smooth_offsets(est[:, 0], est[:, 1], est[:, 2], t, 0.5 * self.settings.fit_span,
-                                 self.settings.min_confidence)
+            j = cc.joints[p]
+            est = np.array(j.estimates).reshape(-1, 3)
+            if j.mag_pairs is None:
+                own = smooth_offsets(est[:, 0], est[:, 1], est[:, 2], t, span, self.settings.min_confidence)
+            else:
+                own = _combined_smooth(j, est, t, span, self.settings)
             return own + joint_offset(cc.parent[p], t)
 
         out: list[Released] = []
@@ -1777,7 +1859,8 @@ class OfflineConstraints:
                 out.append(f'warning: constraint {j.spec.describe()}: '
                            f'{j.axes_message or "too little data to estimate the joint axes"}')
             elif j.has_axes and j.axes_message:
-                out.append(f'constraint {j.spec.describe()}: {j.axes_message}')
+                warn = 'warning: ' if STILL_PARENT_NOTE in j.axes_message else ''
+                out.append(f'{warn}constraint {j.spec.describe()}: {j.axes_message}')
             if j.n_good == 0:
                 out.append(f'warning: constraint {j.spec.describe()}: no usable estimate of the heading '
                            'offset; the child kept its own 6D heading')
@@ -1790,14 +1873,14 @@ def axes_lines(corrector: ChainCorrector, period: float = AXES_SUMMARY_PERIOD) -
     """Live: what to log of the joints' axis estimates since the last call, (warning, line): a
     joint's first refused span as ``wimu process`` words it, then a summary of every refusal so
     far at most once per ``period`` s of stamps (``AxesRefusals.due``), and the axes once they are
-    estimated (not a warning)."""
+    estimated (not a warning, but for axes taken for a still parent)."""
     news, corrector.axes_news = corrector.axes_news, []
     out = []
     for j in news:
         ref, name = j.refusals, j.spec.describe()
         origin = ref.first[0] if j.t_origin is None and ref.first else (j.t_origin or 0.0)
-        if j.has_axes:
-            out.append((False, f'constraint {name}: {j.axes_message}'
+        if j.has_axes:  # (axes taken for a still parent: a warning, as in ``wimu process``' notes)
+            out.append((STILL_PARENT_NOTE in j.axes_message, f'constraint {name}: {j.axes_message}'
                         + (f' (after {ref.count} refused span{"s" if ref.count != 1 else ""})' if ref.count else '')))
         elif ref.count and ref.due(ref.t_end, period):
             line = ref.first_line(origin) if ref.count == 1 else 'the joint axes ' + ref.summary(origin)

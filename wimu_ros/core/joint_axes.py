@@ -502,6 +502,110 @@ def estimate_hinge_axes(gyr_a, gyr_b, acc_a, acc_b, rate_hz, quat_a=None, quat_b
     return _verdict('hinge', ja, jb, rms, excitation, span, note, misfit=misfit, **extra)
 
 
+STILL_PARENT_TILT_DEG = 10.0
+"""deg: a hinge's parent whose vertical (seen in its own frame) stays within this RMS of its mean
+is a still parent (a pendulum's frame): its axis in its own horizontal plane is not observable."""
+CHILD_AXIS_SHARE = 0.9
+"""The share of the child's squared gyro rates about one axis that makes that axis its hinge axis
+(``hinge_axes_still_parent``)."""
+CHILD_AXIS_MIN_RATE = 0.2
+"""rad/s: the child's RMS rate about that axis needed to take it."""
+
+
+def hinge_axes_still_parent(gyr_b, quat_a, quat_b, delta=None, axis_b_hint=None, *, t0: float = 0.0,
+                            rate_hz: float = 100.0, acc_a=None, acc_b=None, mag_a=None, mag_b=None) -> AxisEstimate:
+    """Hinge axes where the parent A hardly turns (a pendulum's frame): B's axis from B's own
+    rotation, A's from it and the relative orientation, ``j_a = mean R_a^T Rz(delta) R_b j_b``.
+
+    With A still, any axis in A's horizontal plane fits the data with another heading offset
+    (``estimate_hinge_axes``' excitation stays low, and its best fit moves from span to span).
+    What is observable is B's axis (B turns about it) and the axis' tilt; the axis within A's
+    horizontal plane is a choice that fixes the relative heading: ``delta`` (rad, per row or
+    one number; None: 0, the 6D frames' own relative heading) is the relative heading taken
+    as right over these rows (the magnetometers' where the field is clean, a known start
+    posture's). Kept constant, the choice gives a constant heading offset (zero when ``delta``
+    was right), and the constraint then follows the 6D frames' drift with it.
+    ``gyr_b`` (n, 3) rad/s, quaternions (n, 4) x, y, z, w sensor -> world (6D frames);
+    ``axis_b_hint``: the sign to give B's axis (the hinge estimate's). ok=False (and the message
+    why) when A tilts more than ``STILL_PARENT_TILT_DEG`` RMS, or B does not turn about one axis
+    (``CHILD_AXIS_SHARE``, ``CHILD_AXIS_MIN_RATE``), or the rows' axes disagree.
+
+    With both sensors' accelerometers and (clean, the same) fields, (n, 3) each (rows with a
+    NaN field left out): a rigid hinge's axis sees the same part of gravity and of the field
+    from both sides (j_a . f_a = j_b . f_b, j_a . m_a = j_b . m_b; B's centripetal and
+    tangential accelerations are perpendicular to the axis), and A's mean readings are two
+    directions, so j_a is one of two unit vectors, no 6D tilt (nor its lag) in it: the one
+    within ``INVARIANT_AGREE_DEG`` of the heading's choice replaces it (clean pendulum stand-ins:
+    0.01-0.3 deg off, against 1.7-3.5 from the heading differences)."""
+    rate = _rate(rate_hz)
+    gb = _rows(gyr_b, 'gyr_b', None)
+    n = len(gb)
+    qa, qb = _quats(quat_a, 'quat_a', n), _quats(quat_b, 'quat_b', n)
+    d = np.zeros(n) if delta is None else np.broadcast_to(np.asarray(delta, float), (n,))
+    good = np.all(np.isfinite(np.hstack([gb, qa, qb, d[:, None]])), axis=1)
+    good &= (np.linalg.norm(np.nan_to_num(qa), axis=1) > 0.5) & (np.linalg.norm(np.nan_to_num(qb), axis=1) > 0.5)
+    idx = np.flatnonzero(good)
+    span = _span(float(t0), rate, idx, n)
+    if idx.size < MIN_SAMPLES:
+        return _fail('hinge', f'too few samples {_where(span)} ({idx.size} finite, need {MIN_SAMPLES})', span)
+    Ra = Rotation.from_quat(qa[idx]).as_matrix()
+    Rb = Rotation.from_quat(qb[idx]).as_matrix()
+    up = _unit(Ra[:, 2, :])  # the world vertical in A's frame
+    tilt = np.degrees(np.arccos(np.clip(up @ _unit(np.mean(up, axis=0)), -1.0, 1.0)))
+    tilt_rms = float(np.sqrt(np.mean(tilt ** 2)))
+    if tilt_rms > STILL_PARENT_TILT_DEG:
+        return _fail('hinge', f'the parent turns {_where(span)} (its vertical {tilt_rms:.1f} deg RMS from '
+                     f'its mean > {STILL_PARENT_TILT_DEG:g}): not a still parent', span)
+    g = gb[idx]
+    w, V = np.linalg.eigh(g.T @ g / len(g))
+    jb = V[:, -1]
+    share = float(w[-1] / max(float(np.sum(w)), 1e-18))
+    if share < CHILD_AXIS_SHARE or math.sqrt(max(float(w[-1]), 0.0)) < CHILD_AXIS_MIN_RATE:
+        return _fail('hinge', f'the child does not turn about one axis {_where(span)} (share {share:.2f} '
+                     f'< {CHILD_AXIS_SHARE:g} or RMS rate {math.sqrt(max(float(w[-1]), 0.0)):.2f} < '
+                     f'{CHILD_AXIS_MIN_RATE:g} rad/s)', span)
+    if axis_b_hint is not None and float(np.asarray(axis_b_hint, float) @ jb) < 0:
+        jb = -jb
+    world_b = _rz_apply(np.einsum('nij,j->ni', Rb, jb), d[idx])
+    m = np.mean(np.einsum('nji,nj->ni', Ra, world_b), axis=0)  # R_a^T Rz(delta) R_b j_b, averaged
+    agree = float(np.linalg.norm(m))
+    if agree < 0.9:
+        return _fail('hinge', f'the axis seen from A moves {_where(span)} (mean length {agree:.2f} < 0.9)', span)
+    ja = m / agree
+    how = 'the relative heading taken as right there'
+    inv = None if mag_a is None else _axis_from_invariants(jb, ja, *(
+        _rows(x, nm, n)[idx] for x, nm in ((acc_a, 'acc_a'), (acc_b, 'acc_b'), (mag_a, 'mag_a'), (mag_b, 'mag_b'))))
+    if inv is not None and math.degrees(math.acos(min(1.0, float(inv @ ja)))) <= INVARIANT_AGREE_DEG:
+        ja, how = inv, "the field's and gravity's parts along the axis"
+    note = f'the parent hardly turns {_where(span)} (tilt {tilt_rms:.1f} deg RMS): axis_a from axis_b and {how}'
+    return AxisEstimate(ja, jb, 0.0, 0.0, True, note, float(span[0]), float(span[1]), 'hinge')
+
+
+INVARIANT_AGREE_DEG = 10.0
+"""deg: the axis from the field's and gravity's parts along it is taken where it is this close to
+the one from the relative heading (which picks one of its two solutions)."""
+
+
+def _axis_from_invariants(jb, ja_hint, fa, fb, ma, mb) -> Optional[np.ndarray]:
+    """A's hinge axis j with j . mean f_a = mean(j_b . f_b) and j . mean m_a = mean(j_b . m_b) (rows
+    with every reading finite): of the two unit solutions the one nearer ``ja_hint``; None with
+    fewer than ``MIN_SAMPLES`` rows or A's gravity and field within 10 deg of parallel."""
+    ok = np.all(np.isfinite(np.hstack([fa, fb, ma, mb])), axis=1)
+    if int(ok.sum()) < MIN_SAMPLES:
+        return None
+    G = np.vstack([np.mean(fa[ok], axis=0), np.mean(ma[ok], axis=0)])
+    c = np.array([float(np.mean(fb[ok] @ jb)), float(np.mean(mb[ok] @ jb))])
+    normal = np.cross(G[0], G[1])
+    size = float(np.linalg.norm(normal))
+    if not math.isfinite(size) or size < math.sin(math.radians(10.0)) * float(np.prod(np.linalg.norm(G, axis=1))):
+        return None
+    x0 = np.linalg.lstsq(G, c, rcond=None)[0]  # the solution in the plane of A's gravity and field
+    gamma = math.sqrt(max(0.0, 1.0 - float(x0 @ x0)))
+    sols = [x0 + gamma * normal / size, x0 - gamma * normal / size]
+    best = _unit(max(sols, key=lambda v: float(v @ ja_hint) / max(float(np.linalg.norm(v)), 1e-12)))
+    return best if np.all(np.isfinite(best)) else None
+
+
 def _numeric_jacobian(f, m: int, h: float = 1e-6) -> np.ndarray:
     cols = []
     for i in range(m):
