@@ -443,3 +443,16 @@ def test_pty_drops_what_nobody_reads_and_counts_it():
     pty.stop()
     assert pty.error is None and pty.overflow_bytes > 0
     assert pty.bytes_written + pty.overflow_bytes == total
+    # nobody reads: each write that did not fit is listed with its item's time, what it took
+    # and what it dropped (in order; all items before the first were written whole)
+    items = list(s.frames_bytes())
+    k = [t for t, _ in items].index(pty.overflows[0][0])
+    assert sum(dropped for _, _, dropped, _ in pty.overflows) == pty.overflow_bytes
+    assert pty.bytes_written >= sum(len(d) for _, d in items[:k]) + pty.overflows[0][1]
+    lengths = {}
+    for t, d in items[k:]:
+        lengths.setdefault(t, set()).add(len(d))
+    assert all(taken + dropped in lengths[t] and dropped > 0 for t, taken, dropped, _ in pty.overflows)
+    assert [o[0] for o in pty.overflows] == sorted(o[0] for o in pty.overflows)
+    assert len(pty.overflows) > 0.8 * (len(items) - k)  # the pty stays (nearly) full
+    assert pty.max_behind == 0.0  # not paced

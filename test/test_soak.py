@@ -1,20 +1,24 @@
 """wimu soak: the pure checks (RSS trend, summary parsing, count bookkeeping) and a 2-minute run."""
 from __future__ import annotations
 
+import itertools
 import re
 import subprocess
 import sys
+import threading
 
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from wimu_ros.commands import soak
 from wimu_ros.commands.soak import packet_number, wire_ticks
 from wimu_ros.core import simulate
 from wimu_ros.core.driver_core import DriverCore
 from wimu_ros.core.settings import DriverSettings
 from wimu_ros.core.layout import PacketDecoder
+from wimu_ros.links.prefetch import prefetched
 from wimu_ros.core.soak_check import (WrittenFrames, compare_counts, parse_driver_summary,
                                       read_vmrss_kb, rss_trend)
 
@@ -99,6 +103,30 @@ def test_written_frames_refuses_backwards_numbers():
     assert w.lost == {1: 2} and w.good == {1: 2}
     with pytest.raises(ValueError, match='node 1: packet 12 after 13'):
         w.add_good(1, 12)
+
+
+def test_tick_feed_segments_of_a_prefetched_stream_are_the_plain_stream():
+    """The soak computes sessions ahead in a thread; the segments still hold every tick once, in order."""
+    def ticks():
+        return soak.wire_ticks(simulate.stream_sessions('free', duration=1.0, rate_hz=50.0, seed=3, sensors=2))
+    plain = list(itertools.islice(ticks(), 200))
+    feed = soak.TickFeed(soak.wire_ticks(prefetched(
+        simulate.stream_sessions('free', duration=1.0, rate_hz=50.0, seed=3, sensors=2), depth=2)))
+    stop = threading.Event()
+    feed.prime()
+    feed.prime()  # the first tick is taken once
+    first, second = list(feed.until(1.5, stop)), list(feed.until(4.0, stop))
+    feed.close()
+    assert [t for t, _, _ in first] == [t for t, _, _ in plain[:75]]
+    assert first + second == plain[:200]
+    assert {kind for _, _, parts in first for kind, _, _ in parts} >= {'frame'}
+
+
+def test_overflow_text_says_where_and_how_far_behind():
+    text = soak.overflow_text([(201.44, 64, 160, 1.25)])
+    assert text == '160 of 224 bytes of the write at t = 201.44 s (the writer 1.25 s behind its clock then)'
+    many = soak.overflow_text([(float(i), 0, 224, 0.0) for i in range(7)], most=5)
+    assert many.count(' of 224 bytes') == 5 and many.endswith('; and 2 more writes')
 
 
 def test_parse_driver_summary_needs_the_line():

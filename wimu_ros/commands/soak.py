@@ -41,6 +41,7 @@ from pathlib import Path
 from typing import Callable, Iterator, Optional
 
 from wimu_ros.core import framing, simulate
+from wimu_ros.links.prefetch import prefetched
 from wimu_ros.core.soak_check import (DriverSummary, RssTrend, WrittenFrames, compare_counts,
                                       parse_driver_summary, read_vmrss_kb, rss_trend)
 
@@ -131,6 +132,22 @@ class TickFeed:
         self._ticks = ticks
         self._held: Optional[Tick] = None
 
+    def prime(self) -> None:
+        """Take the first tick now, so a prefetching thread under the stream computes the
+        next sessions before the link starts (while the pipeline comes up), not beside the
+        writer's first seconds."""
+        if self._held is None:
+            self._held = next(self._ticks)
+
+    def close(self) -> None:
+        """End the stream (and a prefetching thread under it), once no segment reads it."""
+        close = getattr(self._ticks, 'close', None)
+        if close is not None:
+            try:
+                close()
+            except ValueError:  # still running in a writer thread that did not stop
+                pass
+
     def until(self, t_end: float, stop: threading.Event) -> Iterator[Tick]:
         """Ticks with t < t_end (the first later one is kept for the next segment)."""
         while not stop.is_set():
@@ -180,6 +197,8 @@ class Soak:
         self.procs: dict[str, Proc] = {}
         self.written = WrittenFrames()
         self.overflow_bytes = 0
+        self.overflows: list[tuple[float, int, int, float]] = []  # PtySimulator.overflows
+        self.max_behind = 0.0
         self.t0 = time.monotonic()
         self.stop = threading.Event()
         T, o = self.duration, args.outage
@@ -189,7 +208,12 @@ class Soak:
                                  drop_prob=args.drop_prob, outages=self.pauses)
         sessions = simulate.stream_sessions('free', duration=10.0, rate_hz=args.rate, seed=args.fault_seed,
                                             sensors=self.sims, gyro=args.method == 'fused', faults=faults)
-        self.feed = TickFeed(wire_ticks(sessions))
+        # Each 10 s session costs 50-70 ms of CPU to simulate (quiet machine). Done in the
+        # writer's thread, it held the link up at every session boundary (the driver's stamps
+        # jumped by 0.3-4.3 s there in two 30-minute runs at load 3-24) and the backlog then
+        # went into the pty at once, a burst no base station sends. Computed ahead in a thread
+        # of its own, the writer only paces and writes.
+        self.feed = TickFeed(wire_ticks(prefetched(sessions, name='soak-sessions')))
         self.self_rss: list[tuple[float, int]] = []
         self.codes: dict[str, int] = {}
         self._consumers_due = threading.Event()
@@ -296,6 +320,8 @@ class Soak:
             time.sleep(DRAIN_S)  # let the driver read what is in the pty before it is hung up
         finally:
             self.overflow_bytes += sim.overflow_bytes
+            self.overflows += sim.overflows
+            self.max_behind = max(self.max_behind, sim.max_behind)
             self.port.unlink(missing_ok=True)
             sim.stop()
 
@@ -311,6 +337,7 @@ class Soak:
     def run(self) -> None:
         self.say(f'soak: {self.args.sensors} sensors x {self.args.rate:g} Hz for {self.duration:.0f} s, '
                  f'ROS_DOMAIN_ID={self.env["ROS_DOMAIN_ID"]}, work folder {self.workdir}')
+        self.feed.prime()
         self.start_pipeline()
         self.say(f'  pipeline up after {time.monotonic() - self.t0:.1f} s (the recorder matched the driver\'s '
                  f'{len(self.names)} sensor topics {self.matched_after:.1f} s after the driver was started); '
@@ -403,6 +430,16 @@ def trend_lines(soak: Soak, limit: float | None) -> tuple[list[str], list[str]]:
     return lines, problems
 
 
+def overflow_text(overflows: list[tuple[float, int, int, float]], most: int = 5) -> str:
+    """Where the pty stayed full: per write, its stream time, what was dropped, and how far
+    the writer was behind when it began it (far behind: it was writing a backlog at once)."""
+    parts = [f'{dropped} of {taken + dropped} bytes of the write at t = {t:.2f} s (the writer '
+             f'{behind:.2f} s behind its clock then)' for t, taken, dropped, behind in overflows[:most]]
+    if len(overflows) > most:
+        parts.append(f'and {len(overflows) - most} more writes')
+    return '; '.join(parts)
+
+
 def _interrupt(signum: int, frame: object) -> None:
     raise KeyboardInterrupt
 
@@ -438,6 +475,7 @@ def run(args: argparse.Namespace) -> int:
         finally:
             soak.stop.set()
             codes = soak.shutdown()
+            soak.feed.close()
             signal.signal(signal.SIGTERM, previous)
         return report(soak, codes, problems, say)
 
@@ -448,9 +486,11 @@ def report(soak: Soak, codes: dict[str, int], problems: list[str], say: Callable
     w = soak.written
     say(f'  simulator: {sum(w.good.values())} good frames written, {w.bad} bad items '
         f'(garbage or bad CRC), {sum(w.lost.values())} frames never sent (dropped or silenced), '
-        f'{soak.overflow_bytes} bytes not taken by the reader')
+        f'{soak.overflow_bytes} bytes not taken by the reader; the writer at most '
+        f'{soak.max_behind:.2f} s behind its clock when it began a write')
     if soak.overflow_bytes:
-        problems.append(f'{soak.overflow_bytes} bytes did not fit into the pty (driver not reading)')
+        problems.append(f'{soak.overflow_bytes} bytes did not fit into the pty (driver not reading): '
+                        + overflow_text(soak.overflows))
     for name, code in codes.items():
         if code != 0:
             problems.append(f'{name} exited with status {code}:\n' + soak.procs[name].text()[-2000:])

@@ -32,6 +32,11 @@ class PtySimulator:
     ``on_write(item)`` runs right after each item's bytes are written; ``late`` is then how
     many seconds after its paced time they were (a busy machine), 0 when not paced.
     ``frames_written`` counts complete frames (two flags each) fully written.
+    ``overflows`` lists each write that did not fit: (its item's t, bytes taken, bytes
+    dropped, seconds the writer was behind its paced time when it began that write), and
+    ``max_behind`` is the most the writer was ever behind when it began a write (its own
+    stalls, or earlier writes waiting for the reader); both tell a reader that stopped
+    reading from a writer that stalled and then wrote its backlog at once.
     """
 
     def __init__(self, source: Any, realtime: bool = True, speed: float = 1.0,
@@ -51,7 +56,9 @@ class PtySimulator:
         self.frames_written = 0
         self.bytes_written = 0
         self.overflow_bytes = 0
+        self.overflows: list[tuple[float, int, int, float]] = []
         self.late = 0.0
+        self.max_behind = 0.0
         self.error: Optional[BaseException] = None
         self._stop = threading.Event()
         self._done = threading.Event()
@@ -101,12 +108,17 @@ class PtySimulator:
                 t, data = item[0], item[1]
                 if start is None:
                     start, t_first = time.monotonic(), t
+                behind = 0.0
                 if self.realtime:
                     due = start + (t - t_first) / self.speed
                     if due - time.monotonic() > 0 and self._stop.wait(due - time.monotonic()):
                         break
+                    behind = max(0.0, time.monotonic() - due)
+                    self.max_behind = max(self.max_behind, behind)
                 if data:
                     sent = self._write(bytes(data))
+                    if sent < len(data):
+                        self.overflows.append((t, sent, len(data) - sent, behind))
                     self.bytes_written += sent
                     self.items_written += 1
                     if sent == len(data):  # every simulated frame has its own two flags
