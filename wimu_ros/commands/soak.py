@@ -209,8 +209,8 @@ class Soak:
         sessions = simulate.stream_sessions('free', duration=10.0, rate_hz=args.rate, seed=args.fault_seed,
                                             sensors=self.sims, gyro=args.method == 'fused', faults=faults)
         # Each 10 s session costs 50-70 ms of CPU to simulate (quiet machine). Done in the
-        # writer's thread, it held the link up at every session boundary (the driver's stamps
-        # jumped by 0.3-4.3 s there in two 30-minute runs at load 3-24) and the backlog then
+        # writer's thread, it held the link up at session boundaries (the driver's stamps jumped
+        # by 0.3-4.3 s at 152 and 47 of 176 in two 30-minute runs at load 3-24) and the backlog then
         # went into the pty at once, a burst no base station sends. Computed ahead in a thread
         # of its own, the writer only paces and writes.
         self.feed = TickFeed(wire_ticks(prefetched(sessions, name='soak-sessions')))
