@@ -285,3 +285,28 @@ def rcl():
     rclpy.init(context=ctx)
     yield ctx
     rclpy.shutdown(context=ctx)
+
+
+def pty_with_number(path: str, tries: int = 64):
+    """A new pty (master fd, slave fd) at ``path`` (/dev/pts/N, just closed), as another
+    program would get it: the kernel gives the lowest free number, so ptys are opened until
+    one gets N (the others closed again). Skips when another process took N first."""
+    import tty
+
+    extras, found = [], None
+    try:
+        for _ in range(tries):
+            master, slave = os.openpty()
+            if os.ttyname(slave) == path:
+                found = (master, slave)
+                break
+            extras.append((master, slave))
+    finally:
+        for fds in extras:
+            for fd in fds:
+                os.close(fd)
+    if found is None:
+        pytest.skip(f'{path} was taken by another process meanwhile')
+    tty.setraw(found[1])
+    os.set_blocking(found[0], False)
+    return found

@@ -9,7 +9,7 @@ import tty
 import numpy as np
 import pytest
 
-from conftest import wait_for
+from conftest import pty_with_number, wait_for
 from wimu_ros.core.driver_core import DriverCore
 from wimu_ros.core.settings import DriverSettings
 from wimu_ros.core.framing import SF_HANDSHAKE, encode_am, frame_am, sf_encode
@@ -164,6 +164,87 @@ def test_missing_port_named_once_then_retried(tmp_path):
         link.stop()
         if pty:
             pty.unplug()
+
+
+def _direct_pty():
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    return master, slave, os.ttyname(slave)
+
+
+def _pending(master: int) -> bytes:
+    """What a pty's slave side has written, without waiting."""
+    os.set_blocking(master, False)
+    try:
+        return os.read(master, 4096)
+    except BlockingIOError:
+        return b''
+
+
+def test_a_closed_pty_number_given_to_another_pty_is_not_reopened():
+    """/dev/pts numbers are shared by every program (and network namespace) of the machine:
+    once a simulator's pty is closed, the next pty opened anywhere gets its number. The link
+    must not open that pty (it would read and flush another program's stream)."""
+    col = Collector(DriverCore(DriverSettings.for_sensors({1: 'upper_arm'}, rate_hz=20.0), WIMU))
+    master, slave, path = _direct_pty()
+    link = SerialLink(path, col.on_bytes, col.log, **FAST)
+    link.start()
+    other = None
+    try:
+        assert link.wait_connected(10)
+        os.write(master, b''.join(frame(1, n) for n in range(3)))
+        assert wait_for(lambda: col.numbers() == [0, 1, 2])
+        os.close(master)          # the simulator ends
+        os.close(slave)
+        assert wait_for(lambda: not link.connected)
+        other = pty_with_number(path)    # another program's new pty, the same number
+        before = link.failures
+        os.write(other[0], frame(1, 50))
+        assert wait_for(lambda: link.failures >= before + 3)     # tried again, and again
+        assert link.connects == 1 and col.numbers() == [0, 1, 2]
+        # its stream is left alone: not read, not flushed
+        os.set_blocking(other[1], False)
+        assert os.read(other[1], 4096) == frame(1, 50)
+        warns = [m for lv, m in col.logs if lv == 'warn']
+        assert len(warns) == 1 and warns[0].startswith(f'serial port {path} now leads to another '
+                                                       'pseudo-terminal'), col.logs
+    finally:
+        link.stop()
+        if other:
+            for fd in other:
+                os.close(fd)
+
+
+def test_a_pty_link_is_followed_when_re_made_not_when_stale(tmp_path):
+    """Through a symlink: a link its program re-makes for its new pty (socat's link=, the
+    Shimmer3 units' ports) is followed even to the same number; a link left pointing at a
+    closed pty's number is not."""
+    col = Collector(DriverCore(DriverSettings.for_sensors({1: 'upper_arm'}, rate_hz=20.0), WIMU))
+    link_path = tmp_path / 'ttyLINK'
+    master, slave, path = _direct_pty()
+    link_path.symlink_to(path)
+    link = SerialLink(str(link_path), col.on_bytes, col.log, **FAST)
+    link.start()
+    fds = []
+    try:
+        assert link.wait_connected(10)
+        os.close(master)
+        os.close(slave)
+        assert wait_for(lambda: not link.connected)
+        fds = list(pty_with_number(path))     # the stale link leads to another pty now
+        before = link.failures
+        assert wait_for(lambda: link.failures >= before + 3)
+        assert link.connects == 1 and _pending(fds[0]) == b''
+        tmp = tmp_path / 'ttyLINK.tmp'          # its program re-makes the link: followed
+        tmp.symlink_to(path)
+        os.replace(tmp, link_path)
+        assert wait_for(lambda: link.connects == 2)
+        os.write(fds[0], frame(1, 7))
+        assert wait_for(lambda: col.numbers() == [7])
+    finally:
+        link.stop()
+        for fd in fds:
+            os.close(fd)
 
 
 class TinySfServer:

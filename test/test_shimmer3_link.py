@@ -5,11 +5,13 @@ injected per unit and the healthy units must go on undisturbed.
 """
 from __future__ import annotations
 
+import os
 import time
 
 import numpy as np
 import pytest
 
+from conftest import pty_with_number, wait_for
 from wimu_ros.core import shimmer3 as s3
 from wimu_ros.core import simulate
 from wimu_ros.core.health import ERROR, OK
@@ -158,6 +160,31 @@ def test_vanishing_port_reconnects(tmp_path):
     assert rig.lines('error', 'streaming failed: port lost') or rig.lines('error', 'no data for')
     assert len(rig.lines('error', 'port does not exist')) == 1
     assert len(rig.lines('info', 'streaming at 51.2 Hz')) == 2
+
+
+def test_a_vanished_pty_number_given_to_another_pty_is_not_opened():
+    """A unit's pty path (/dev/pts/N, no link) after the unit vanished: the next pty opened on
+    the machine gets N; the unit's link must not open it (it would send that program the
+    unit's commands and read its stream)."""
+    with Rig([Shimmer3Faults()], vanish={0: 1.0}) as rig:
+        path = rig.sim.ports[0]
+        assert rig.links[0].wait_streaming(10)
+        assert wait_for(lambda: rig.lines('error', 'port does not exist'), 15)
+        master, slave = pty_with_number(path)
+        try:
+            before = rig.links[0].attempts
+            assert wait_for(lambda: rig.links[0].attempts >= before + 3, 15)
+            try:
+                sent = os.read(master, 4096)
+            except BlockingIOError:
+                sent = b''
+            assert sent == b''                        # no command written to it
+            assert rig.cores[0].connects == 1
+            refused = rig.lines('error', 'now leads to another pseudo-terminal')
+            assert len(refused) == 1 and refused[0].startswith(f'{rig.cores[0].name} ({path}): '), rig.logs
+        finally:
+            os.close(master)
+            os.close(slave)
 
 
 def test_calibration_files_on_top_of_the_unit_calibration(tmp_path):

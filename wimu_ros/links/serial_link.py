@@ -6,6 +6,7 @@ from typing import Optional
 
 import serial
 
+from .pty_guard import PtyGuard
 from .reconnect import LogFn, OnBytes, ReconnectingReader
 
 DEFAULT_BAUD = 115200
@@ -14,7 +15,8 @@ DEFAULT_BAUD = 115200
 class SerialLink(ReconnectingReader):
     """Reads ``port`` at ``baud``; reopens it after an unplug, with backoff.
 
-    A port that does not exist at start is reported once by name, then retried.
+    A port that does not exist at start is reported once by name, then retried. A pty
+    whose number now belongs to another pty is not reopened (``pty_guard``).
     """
 
     def __init__(self, port: str, on_bytes: OnBytes, log: Optional[LogFn] = None,
@@ -24,6 +26,8 @@ class SerialLink(ReconnectingReader):
         self.baud = int(baud)
         self.read_timeout = read_timeout
         self._serial: Optional[serial.Serial] = None
+        self._guard = PtyGuard(port)
+        self._refused: Optional[str] = None
 
     def describe(self) -> str:
         return f'serial port {self.port}'
@@ -31,10 +35,18 @@ class SerialLink(ReconnectingReader):
     def _open(self) -> None:
         if not os.path.exists(self.port):
             raise FileNotFoundError(2, 'does not exist')
+        refusal = self._guard.refusal()
+        if refusal is not None:
+            if refusal != self._refused:
+                self._refused = refusal
+                self.log('warn', f'serial port {refusal}')
+            raise OSError('another pty has its number')
         try:
             self._serial = serial.Serial(self.port, self.baud, timeout=self.read_timeout)
         except serial.SerialException as exc:
             raise OSError(str(exc)) from exc
+        self._guard.opened()
+        self._refused = None
 
     def _read(self) -> bytes:
         s = self._serial

@@ -28,6 +28,7 @@ import serial
 
 from ..core import shimmer3 as s3
 from ..core.shimmer3_unit import STREAMING, Shimmer3UnitCore
+from .pty_guard import PtyGuard
 
 LogFn = Callable[[str, str], None]
 OnReadings = Callable[[list], None]
@@ -61,6 +62,7 @@ class Shimmer3PortLink:
         self.attempts = 0
         self.consumer_errors = 0
         self._serial: Optional[serial.Serial] = None
+        self._guard = PtyGuard(core.port)
         self._stop = threading.Event()
         self._streaming = threading.Event()
         self._thread = threading.Thread(target=self._run, name=f'shimmer3 {core.port}', daemon=True)
@@ -154,10 +156,14 @@ class Shimmer3PortLink:
         self._state('opening')
         if not os.path.exists(self.core.port):
             raise UnitFailure('port does not exist (unit off, or `rfcomm bind` not done?)')
+        refusal = self._guard.refusal()
+        if refusal is not None:
+            raise UnitFailure(f'port {refusal}')
         try:
             self._serial = serial.Serial(self.core.port, self.baud, timeout=0.05)
         except (serial.SerialException, OSError) as exc:
             raise UnitFailure(f'cannot open the port: {exc}') from None
+        self._guard.opened()
         self._offset = 0
 
     def _read(self) -> bytes:
