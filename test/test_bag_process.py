@@ -23,6 +23,7 @@ from wimu_ros.core.orientation import make_method
 from wimu_ros.core.pairing import DtRule
 from wimu_ros.core.pipeline import run_core_pipeline
 from wimu_ros.core.simulate import simulate_session
+from wimu_ros.core.settings import SettingError
 
 from conftest import play_through_nodes
 
@@ -180,8 +181,11 @@ def test_process_any_rep145_imu_from_ros1_bag(tmp_path):
         q = [m.orientation for _, _, _, m in bag.messages(['/imu/data'])][-1]
     # flat, z up, field north: the sensor frame is ENU, the identity
     np.testing.assert_allclose([q.x, q.y, q.z, abs(q.w)], [0, 0, 0, 1], atol=1e-12)
-    with pytest.raises(ValueError, match='under prefix /wimu/nothing'):
+    with pytest.raises(SettingError) as e:  # a bad setting (exit 2): the option and the bag's prefixes
         process(path, tmp_path / 'x.bag', ProcessOptions(prefixes=['/wimu/nothing']))
+    assert str(e.value) == (f"--prefix '/wimu/nothing': not in {path} (no P/imu/data_raw nor sensor_msgs/Imu "
+                            "P/imu/data); its prefixes: /")
+    assert not (tmp_path / 'x.bag').exists()
 
 
 def test_plot_writes_one_png_per_joint(tmp_path):

@@ -67,6 +67,22 @@ def test_spec_parsing():
     assert cs.parse_spec('/:/b:hinge').parent == '' and cs.parse_spec('/a/:/b:hinge').axis_a is None
 
 
+def test_spec_prefixes_follow_the_prefix_rule():
+    """A prefix without the leading '/' is relative: resolved in the root namespace, as
+    ``--prefix`` resolves it (core.types.normalize_prefix; it was refused: "must start with
+    '/'"), or by the caller's ``resolve`` (the node: its namespace); absolute ones as given."""
+    s = cs.parse_spec(' lab/a : lab/b/ :hinge:0,0,1')
+    assert (s.parent, s.child, s.axis_a) == ('/lab/a', '/lab/b', (0.0, 0.0, 1.0))
+    plain = cs.parse_spec('/lab/a:/lab/b:hinge')
+    rel = cs.parse_spec('lab/a:lab/b:hinge')
+    assert (rel.parent, rel.child, rel.kind) == (plain.parent, plain.child, plain.kind)
+    ns = cs.parse_spec('lab/a:/lab/b:elbow', resolve=lambda p: p if p.startswith('/') else '/ns/' + p)
+    assert (ns.parent, ns.child) == ('/ns/lab/a', '/lab/b')
+    assert cs.check_specs([rel], ['lab/a', '/lab/b/']) == [rel]   # known prefixes by the same rule
+    with pytest.raises(cs.ConstraintError, match="same sensor"):
+        cs.parse_spec('lab/a:/lab/a/:hinge')
+
+
 @pytest.mark.parametrize('text, words', [
     ('/a:/b', 'expected PARENT:CHILD:KIND'),
     ('/a:/b:knee', "unknown joint kind 'knee'"),
@@ -75,7 +91,7 @@ def test_spec_parsing():
     ('/a:/b:hinge:0,0,0', 'is zero'),
     ('/a:/b:elbow:0,1,0', 'pronation axis'),
     ('/a:/b:elbow:0,1,0:nan,0,1', 'pronation axis'),
-    ('a:/b:hinge', "must start with '/'"),
+    (':/b:hinge', "parent prefix is empty ('/' is the root namespace)"),
     ('/a:/a:hinge', 'same sensor'),
 ])
 def test_spec_errors_name_option_and_problem(text, words):

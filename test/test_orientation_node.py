@@ -78,3 +78,18 @@ def test_orientation_node_on_a_foreign_imu_namespace(ros_env, tmp_path):
     assert err.magnitude() < 1e-6
     v = rpy[-1].vector
     np.testing.assert_allclose([v.x, v.y, v.z], [TRUE['pitch'], TRUE['yaw'], TRUE['roll']], atol=1e-6)
+
+
+def test_constraint_prefixes_follow_the_prefixes_rule():
+    """A relative prefix in ``constraints`` is resolved in the node's namespace, as ``prefixes``
+    is (it was refused: "must start with '/'"); absolute ones as given; unknown ones named."""
+    import pytest
+    from wimu_ros.nodes.orientation import ParameterValueError, constraint_specs
+    cfg = {'constraints': ['lab/a:/ns/lab/b/:hinge:0,0,1'], 'constraint': 'none', 'method': 'fused',
+           'shoulder_sensor': 'upper_arm', 'elbow_sensor': 'forearm', 'trunk_sensor': ''}
+    where = lambda p: '/ns/' + p  # noqa: E731 (the node in namespace /ns)
+    (spec,) = constraint_specs(cfg, ['/ns/lab/a', '/ns/lab/b'], where)
+    assert (spec.parent, spec.child, spec.kind, spec.axis_a) == ('/ns/lab/a', '/ns/lab/b', 'hinge', (0.0, 0.0, 1.0))
+    with pytest.raises(ParameterValueError, match=r"parameter 'constraints' 'lab/a:/ns/lab/b/:hinge:0,0,1': "
+                                                  r"unknown prefix '/ns/lab/a'; sensors: /lab/a, /ns/lab/b"):
+        constraint_specs(cfg, ['/lab/a', '/ns/lab/b'], where)

@@ -376,3 +376,28 @@ def test_a_gyro_bias_beyond_the_filters_limit_is_named_and_the_large_bias_preset
     assert 'fused preset large_bias (default with the gyro bias estimate up to 6 deg/s)' in big.stderr
     before, after = rmse_after(ch, tmp_path / 'd.bag'), rmse_after(ch, tmp_path / 'b.bag')
     assert after < 2.5 and after < 0.2 * before, (before, after)  # measured 17.4 -> 1.8 deg
+
+
+def test_prefix_not_in_the_bag_is_a_bad_setting_and_relative_prefixes_resolve_in_the_root(chain, reference,
+                                                                                       tmp_path):
+    """``--prefix /lab/c`` that the bag does not have: exit 2 (a bad setting; it was exit 1),
+    one line naming the option and the bag's prefixes, no OUT. A prefix without the leading '/'
+    is relative, resolved in the root namespace by ``--prefix`` and ``--constraint`` alike
+    (core.types.normalize_prefix; ``--constraint`` refused it: "must start with '/'"): the same
+    bytes as the absolute names."""
+    write_lab_bag(tmp_path / 'in', chain)
+    r = wimu_process(tmp_path / 'in', tmp_path / 'bad.bag', '--method', 'fused', '--prefix', PA,
+                     '--prefix', '/lab/c', '--constraint', SPEC)
+    assert r.returncode == 2
+    assert r.stderr.splitlines() == [
+        f"wimu process: --prefix '/lab/c': not in {tmp_path / 'in'} (no P/imu/data_raw nor sensor_msgs/Imu "
+        "P/imu/data); its prefixes: /lab/a, /lab/b"]
+    assert not (tmp_path / 'bad.bag').exists()
+    rel = wimu_process(tmp_path / 'in', tmp_path / 'rel.bag', '--method', 'fused', '--fused-preset', 'default',
+                       '--prefix', 'lab/a', '--prefix', 'lab/b/', '--constraint',
+                       'lab/a:lab/b:hinge:0.2,0.9,0.3:-0.4,0.8,0.1')
+    assert rel.returncode == 0, rel.stderr
+    for p in (PA, PB):
+        s_ref, q_ref = outputs(reference, p)
+        s, q = outputs(tmp_path / 'rel.bag', p)
+        assert len(s) == len(chain.t) and np.array_equal(s, s_ref) and np.array_equal(q, q_ref)

@@ -60,7 +60,7 @@ from wimu_ros.core import units
 from wimu_ros.core.driver_core import DriverCore
 from wimu_ros.core.joint_merge import JointMerge
 from wimu_ros.core.settings import (ConstraintSettings, DriverSettings, JointSettings, OrientationSettings,
-                                    ProcessSettings, Settings, shared)
+                                    ProcessSettings, SettingError, Settings, shared)
 from wimu_ros.core.layout import PacketDecoder
 from wimu_ros.core.pairing import Pairer
 from wimu_ros.core.rate import FALLBACK_HZ, RateGate
@@ -594,9 +594,11 @@ def _process(inp: str | Path, out: Path, tmp: Path, opts: ProcessOptions | None,
         elif asked is not None:
             prefixes = [rd.normalize_prefix(p) for p in asked]
             missing = [p for p in prefixes if rd.imu_input(bag.topics, p) is None]
-            if missing:
-                raise ValueError(f'{inp}: no {rd.DATA_RAW} (nor sensor_msgs/Imu {rd.DATA}) topic under prefix '
-                                 + ', '.join(p or '/' for p in missing))
+            if missing:  # a bad setting (exit 2): the option, and what the bag has
+                has = sorted(set(found) | set(rd.data_only_prefixes(bag.topics)))
+                raise SettingError('--prefix ' + ', '.join(repr(p or '/') for p in missing)
+                                   + f': not in {inp} (no P/{rd.DATA_RAW} nor sensor_msgs/Imu P/{rd.DATA}); '
+                                   + 'its prefixes: ' + (', '.join(p or '/' for p in has) or 'none'))
         else:
             prefixes = found or rd.data_only_prefixes(bag.topics)
         if not prefixes:

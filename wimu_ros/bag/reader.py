@@ -28,6 +28,7 @@ from rosbags.rosbag2.reader import DirectoryReader
 from rosbags.rosbag2.storage_sqlite3 import Sqlite3Reader
 
 from wimu_ros.bag.typestore import typestore
+from wimu_ros.core.types import normalize_prefix  # noqa: F401 (the rule of every --prefix; a name of this module)
 
 DATA_RAW = 'imu/data_raw'
 MAG = 'imu/mag'
@@ -499,14 +500,6 @@ def select_topics(topics: Iterable[str], patterns: Sequence[str] | None) -> list
     if patterns is None:
         return names
     return [n for n in names if any(fnmatch.fnmatchcase(n, p) for p in patterns)]
-
-
-def normalize_prefix(prefix: str) -> str:
-    """'/wimu/forearm/' -> '/wimu/forearm'; '/' and '' -> '' (the root namespace)."""
-    p = prefix.strip().rstrip('/')
-    if p and not p.startswith('/'):
-        p = '/' + p
-    return p
 
 
 def prefix_topic(prefix: str, suffix: str) -> str:

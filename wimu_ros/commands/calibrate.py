@@ -169,8 +169,8 @@ def open_link(args, node_id: int) -> LinkSource:
 
 def read_bag_si(bag: str, prefix: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(accel, mag, gyro) SI rows from ``P/imu/data_raw`` and ``P/imu/mag`` of a bag."""
-    from wimu_ros.bag.reader import BagReader
-    p = '/' + prefix.strip('/') if prefix.strip('/') else ''
+    from wimu_ros.bag.reader import BagReader, normalize_prefix
+    p = normalize_prefix(prefix)  # the rule of every --prefix ('lab/a' is '/lab/a')
     want = {f'{p}/imu/data_raw': 'imu', f'{p}/imu/mag': 'mag'}
     acc, gyr, mag = [], [], []
     try:

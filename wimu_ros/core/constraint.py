@@ -91,13 +91,14 @@ from collections import deque
 from itertools import chain
 from operator import itemgetter
 from dataclasses import dataclass, field
-from typing import Any, Optional, Sequence
+from typing import Any, Callable, Optional, Sequence
 
 import numpy as np
 
 from .frames import rotate, rotate_rows, turn_z, turn_z_rows, wrap_angle, wrap_pi  # noqa: F401 (the names of this module too)
 from .pairing import MAX_GAP
 from .rate import estimate_rate
+from .types import normalize_prefix
 
 KINDS = ('hinge', 'elbow', 'ball')
 AXIS_KINDS = ('hinge', 'elbow')
@@ -134,11 +135,6 @@ class ConstraintSpec:
         return f'{self.parent or "/"}:{self.child or "/"}:{self.kind}'
 
 
-def _norm_prefix(p: str) -> str:
-    p = p.strip().rstrip('/')
-    return p
-
-
 def _axis(text: str, option: str, spec: str, which: str) -> tuple:
     parts = text.split(',')
     try:
@@ -153,19 +149,23 @@ def _axis(text: str, option: str, spec: str, which: str) -> tuple:
     return (v[0] / n, v[1] / n, v[2] / n)
 
 
-def parse_spec(text: str, option: str = '--constraint') -> ConstraintSpec:
+def parse_spec(text: str, option: str = '--constraint',
+               resolve: Callable[[str], str] = normalize_prefix) -> ConstraintSpec:
     """``/A:/B:hinge[:AX,AY,AZ[:BX,BY,BZ]]`` or ``/A:/B:elbow[:FX,FY,FZ[:PX,PY,PZ]]``.
 
-    A and B are REP 145 prefixes ('/' is the root namespace). One axis given:
-    the same numbers are used in B's frame (sensors strapped alike)."""
+    A and B are REP 145 prefixes ('/' is the root namespace), each through ``resolve``: by
+    default ``core.types.normalize_prefix``, the rule of ``--prefix`` (a name without the
+    leading '/' is relative to the root namespace: 'lab/a' is '/lab/a'); the orientation
+    node resolves a relative one in its namespace. One axis given: the same numbers are used
+    in B's frame (sensors strapped alike)."""
     parts = str(text).strip().split(':')
     if len(parts) < 3 or len(parts) > 5:
         raise ConstraintError(f'{option} {text!r}: expected PARENT:CHILD:KIND[:AXIS_A[:AXIS_B]] '
                               f'with KIND one of {", ".join(KINDS)}')
     a, b, kind = parts[0].strip(), parts[1].strip(), parts[2].strip()
     for p, which in ((a, 'parent'), (b, 'child')):
-        if not p.startswith('/'):
-            raise ConstraintError(f"{option} {text!r}: {which} prefix {p!r} must start with '/'")
+        if not p:
+            raise ConstraintError(f"{option} {text!r}: {which} prefix is empty ('/' is the root namespace)")
     if kind not in KINDS:
         raise ConstraintError(f'{option} {text!r}: unknown joint kind {kind!r}; allowed: {", ".join(KINDS)}')
     if kind == 'ball' and len(parts) > 3:
@@ -179,7 +179,7 @@ def parse_spec(text: str, option: str = '--constraint') -> ConstraintSpec:
         if kind == 'elbow':
             raise ConstraintError(f'{option} {text!r}: elbow needs the pronation axis in B too '
                                   '(FX,FY,FZ:PX,PY,PZ) or no axes at all')
-    pa, pb = _norm_prefix(a), _norm_prefix(b)
+    pa, pb = resolve(a), resolve(b)
     if pa == pb:
         raise ConstraintError(f'{option} {text!r}: parent and child are the same sensor')
     return ConstraintSpec(pa, pb, kind, ax_a, ax_b, str(text))
@@ -188,7 +188,7 @@ def parse_spec(text: str, option: str = '--constraint') -> ConstraintSpec:
 def check_specs(specs: Sequence[ConstraintSpec], known: Optional[Sequence[str]] = None,
                 option: str = '--constraint') -> list[ConstraintSpec]:
     """A chain (or tree) of joints: every child one parent, no cycle; prefixes in ``known``."""
-    known_set = None if known is None else {_norm_prefix(k) for k in known}
+    known_set = None if known is None else {normalize_prefix(k) for k in known}
     parent_of: dict[str, str] = {}
     for s in specs:
         if known_set is not None:

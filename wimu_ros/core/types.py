@@ -22,6 +22,19 @@ PACKET_MOD = 65536
 """Packet numbers are 16 bit: they wrap at this (health, driver, soak check, encoders)."""
 
 
+def normalize_prefix(prefix: str) -> str:
+    """A sensor's topic prefix (REP 145 ``P/imu/data_raw``) as one absolute name, the one rule of
+    ``--prefix``, ``--constraint`` and the orientation node's ``constraints``: trailing '/' dropped,
+    '/' and '' the root namespace (''), and a name without the leading '/' relative, resolved as
+    ROS resolves it in the root namespace (``ros2 topic echo lab/a/imu/data_raw`` is
+    ``/lab/a/imu/data_raw``): 'lab/a/' -> '/lab/a'. (A bag has no namespace; a node resolves a
+    relative name in its own, ``nodes.orientation.resolved_prefix``.)"""
+    p = prefix.strip().rstrip('/')
+    if p and not p.startswith('/'):
+        p = '/' + p
+    return p
+
+
 class PacketError(ValueError):
     """A packet that cannot be used (``reason``: a short key counted in the diagnostics);
     the framing's and the layouts' errors are PacketErrors (``core.protocols``)."""

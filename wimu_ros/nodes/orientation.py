@@ -45,7 +45,7 @@ from wimu_ros.core.clocks import PAUSE_S, ClockAligner, ClockFeed
 from wimu_ros.core.pairing import Pairer
 from wimu_ros.core.rate import FALLBACK_HZ, RateGate
 from wimu_ros.core.settings import ConstraintSettings, DriverSettings, JointSettings, OrientationSettings
-from wimu_ros.core.types import COV_NOT_PROVIDED, COV_ORIENTATION
+from wimu_ros.core.types import COV_NOT_PROVIDED, COV_ORIENTATION, normalize_prefix
 from wimu_ros.nodes.params import (ParameterValueError, declare_all, publish_wanted, read_raw, sensor_names,
                                    with_receive_time)
 from wimu_ros.nodes.qos import DIAGNOSTICS_QOS, QOS, RELEASE_RATE, Pacer
@@ -79,7 +79,8 @@ def constraint_specs(cfg: dict, prefixes: list[str], where=lambda p: '/' + p.lst
                      ) -> list[core_constraint.ConstraintSpec]:
     """The node's joint constraints from its parameters (ParameterValueError naming the parameter).
     ``prefixes``: the sensors' resolved (absolute) prefixes; ``where``: a prefix resolved
-    in the node's namespace."""
+    in the node's namespace, as a relative prefix of ``constraints`` is (the rule of
+    ``prefixes``; ``wimu process`` resolves it in the root namespace)."""
     texts = [t for t in cfg['constraints'] if t]
     if cfg['constraint'] == 'elbow':
         (fx, fy, fz), (px, py, pz) = core_constraint.NOMINAL_ELBOW_AXES
@@ -93,8 +94,13 @@ def constraint_specs(cfg: dict, prefixes: list[str], where=lambda p: '/' + p.lst
     option = "parameter 'constraints'" if cfg['constraints'] != [''] else "parameter 'constraint'"
     if cfg['method'] != 'fused':
         raise ParameterValueError(f"{option} needs 'method' fused (the gyroscope and VQF), not {cfg['method']!r}")
+    def resolve(p: str) -> str:
+        p = p.strip()
+        return normalize_prefix(p) if p.startswith('/') else where(p.rstrip('/'))
+
     try:
-        return core_constraint.check_specs([core_constraint.parse_spec(t, option) for t in texts], prefixes, option)
+        return core_constraint.check_specs([core_constraint.parse_spec(t, option, resolve) for t in texts],
+                                           prefixes, option)
     except core_constraint.ConstraintError as exc:
         raise ParameterValueError(str(exc)) from None
 
