@@ -890,3 +890,15 @@ def test_axes_refused_on_slow_motion_live_lines_first_then_every_period():
     assert after and all(d.level == cs.WARN and d.message.startswith('no joint axes yet: refused for ')
                          and dict(d.values)['axes'] == 'pending' for d in after)
     assert all(math.isfinite(float(dict(d.values)['heading_offset_deg'])) for d in levels)
+
+
+def test_no_field_check_says_once_after_the_learning_span_without_a_field():
+    """Live combined mode: no magnetometer sample in the first mag_learn_time s of stamps ->
+    True once (the node's WARN); a field in that span (even late in it) -> never."""
+    c = cs.NoFieldCheck(3.0)
+    said = [c.push(10.0 + 0.01 * k, False) for k in range(400)]
+    assert said.index(True) == 300 and sum(said) == 1
+    late = cs.NoFieldCheck(3.0)
+    assert not any(late.push(10.0 + 0.01 * k, k == 250) for k in range(1000))
+    assert cs.no_field_note('') == ('constraint mode combined: no field to combine with for / (no imu/mag): '
+                                    "its joints' heading from the constraint alone, as magfree")

@@ -242,3 +242,58 @@ def test_live_axes_refused_on_slow_motion_warn_once_then_summarise(tmp_path, ros
     assert len(refused) >= 5 and all(s.level == 1 and s.message.startswith('no joint axes yet: refused for ')
                                      and {kv.key: kv.value for kv in s.values}['axes'] == 'pending' for s in refused)
     assert live[-1].message == off[-1].message and live[-1].level == 1, (live[-1].message, off[-1].message)
+
+
+def test_live_combined_mode_without_any_magnetometer_says_so_as_wimu_process(tmp_path, ros_env):
+    """Two 6D IMUs (no imu/mag at all) played into the orientation node with ``constraint_mode:
+    combined`` (before: nothing said live; ``wimu process`` warned): one WARN per sensor, the
+    words of ``wimu process`` (core.constraint.no_field_note, after the first 3 s of stamps
+    without a field: ``NoFieldCheck``), the sensor's ``wimu input`` status WARN with the same
+    line on /diagnostics, and the orientations those of ``wimu process`` (1e-9 rad)."""
+    from wimu_ros.core.constraint import no_field_note
+
+    ch = sc.make_chain('hinge', duration=12.0, seed=4, axis_a=(0.2, 0.9, 0.3), axis_b=(-0.4, 0.8, 0.1))
+    src = tmp_path / 'in.bag'
+    write_chain_bag(src, ch, prefixes=(UA, FA), mag=False)
+    spec = f'{UA}:{FA}:hinge:0.2,0.9,0.3:-0.4,0.8,0.1'
+    offline = tmp_path / 'offline.bag'
+    report = process(src, offline, ProcessOptions(method='fused', fused_preset='default', rate_hz=100.0,
+                                                  constraints=[spec], constraint_mode='combined'))
+    words = [no_field_note(UA), no_field_note(FA)]
+    assert sorted(w for w in report.warnings if 'no field' in w) == sorted(words), report.warnings
+    assert words[0] == ('constraint mode combined: no field to combine with for /wimu/upper_arm (no imu/mag): '
+                        "its joints' heading from the constraint alone, as magfree")
+    node = start(['wimu_ros.nodes.orientation', '--ros-args',
+                  *sum((['-p', a] for a in NODE_PARAMS + [f'constraints:=["{spec}"]', 'constraint_mode:=combined']),
+                       [])], ros_env)
+    rec_path = tmp_path / 'live.bag'
+    rec = None
+    try:
+        rec = record_and_play(rec_path, src, ['/wimu/*/imu/data', '/diagnostics'], '2', ros_env)
+        n = len(ch.t)
+        wait_recorded(rec_path, {f'{UA}/imu/data': n - 5, f'{FA}/imu/data': n - 5}, quiet=5.0,
+                      alive=lambda: rec.poll() is None)
+        node.send_signal(signal.SIGINT)   # (it sends what it still held)
+        _, err = node.communicate(timeout=60)
+        wait_recorded(rec_path, {f'{UA}/imu/data': n, f'{FA}/imu/data': n, '/diagnostics': 3}, quiet=3.0,
+                      alive=lambda: rec.poll() is None)
+        rec.send_signal(signal.SIGINT)
+        rec.communicate(timeout=60)
+    finally:
+        stop_all([node] + ([rec] if rec else []))
+    said = [ln for ln in err.splitlines() if 'no field to combine' in ln]
+    assert len(said) == 2 and all(ln.startswith('[WARN]') for ln in said), err[-3000:]
+    assert sorted(ln.split(']: ', 1)[1] for ln in said) == sorted(words), said
+    for prefix in (UA, FA):
+        sl, ql = orientations(rec_path, prefix)
+        so, qo = orientations(offline, prefix)
+        assert len(so) == len(sl) == len(ch.t) and np.array_equal(sl, so)
+        np.testing.assert_allclose(ql, qo, atol=1e-9, rtol=0)
+    with BagReader(rec_path) as bag:
+        last = {}
+        for _, _, _, m in bag.messages(['/diagnostics']):
+            for s in m.status:
+                last[s.name] = s
+    for prefix, w in zip((UA, FA), words):
+        st = last[f'wimu input {prefix}']
+        assert st.level == 1 and w in st.message.split('; '), (st.level, st.message)

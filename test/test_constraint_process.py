@@ -17,14 +17,15 @@ T0 = 1_000_000_000_000  # ns: the recording starts at 1000 s
 PA, PB = '/lab/thigh', '/lab/shank'
 
 
-def write_chain_bag(path: Path, ch: sc.TwoSegmentData, prefixes=(PA, PB), gyro=(True, True)) -> None:
+def write_chain_bag(path: Path, ch: sc.TwoSegmentData, prefixes=(PA, PB), gyro=(True, True), mag=True) -> None:
     with wr.BagWriter(path) as bag:
         for k, t in enumerate(ch.t):
             stamp = T0 + int(round(t * 1e9))
             for p, g, a, m, has_g in zip(prefixes, (ch.gyr_a, ch.gyr_b), (ch.acc_a, ch.acc_b),
                                          (ch.mag_a, ch.mag_b), gyro):
                 frame = p.rsplit('/', 1)[-1]
-                bag.write(f'{p}/imu/mag', wr.MAG, stamp, wr.mag_msg(stamp, frame, m[k]))
+                if mag:
+                    bag.write(f'{p}/imu/mag', wr.MAG, stamp, wr.mag_msg(stamp, frame, m[k]))
                 bag.write(f'{p}/imu/data_raw', wr.IMU, stamp,
                           wr.imu_msg(stamp, frame, a[k], g[k] if has_g else None))
 

@@ -346,8 +346,8 @@ def test_combined_mode_without_any_magnetometer_topic_says_so(chain, tmp_path):
     free = process(tmp_path / 'in.bag', tmp_path / 'free.bag')
     both = process(tmp_path / 'in.bag', tmp_path / 'both.bag', '--constraint-mode', 'combined')
     warn = [ln for ln in both.stderr.splitlines() if 'warning' in ln]
-    assert warn == [f'wimu process: warning: --constraint-mode combined: no imu/mag topic for {PA}, {PB}: '
-                    "their joints' heading from the constraint alone, as magfree"], both.stderr
+    assert warn == [f'wimu process: warning: constraint mode combined: no field to combine with for {p} (no imu/mag): '
+                    "its joints' heading from the constraint alone, as magfree" for p in (PA, PB)], both.stderr
     assert not [ln for ln in free.stderr.splitlines() if 'warning' in ln], free.stderr
     for p in (PA, PB):
         assert np.array_equal(outputs(tmp_path / 'both.bag', p)[1], outputs(tmp_path / 'free.bag', p)[1])

@@ -624,10 +624,8 @@ def _process(inp: str | Path, out: Path, tmp: Path, opts: ProcessOptions | None,
                 report.notes.append(f'{named[name].prefix or "/"}: SI calibration ({c.date}) applied')
         constraints = _constraint_stage(opts, tracks)
         if constraints is not None and opts.constraint_mode == 'combined':
-            no_mag = [p or "/" for p in sorted(constraints.prefixes) if rd.prefix_topic(p, rd.MAG) not in bag.topics]
-            if no_mag:  # (6D IMUs: nothing to combine with; said, not refused)
-                report.warnings.append(f'--constraint-mode combined: no {rd.MAG} topic for {", ".join(no_mag)}: '
-                                       'their joints\' heading from the constraint alone, as magfree')
+            report.warnings += [core_constraint.no_field_note(p) for p in sorted(constraints.prefixes)
+                                if rd.prefix_topic(p, rd.MAG) not in bag.topics]  # (6D IMUs; the node's words)
         by_name = {t.name: t for t in tracks.values()}
         chain = opts.chain_model()
         sensors = chain.sensors

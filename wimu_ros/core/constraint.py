@@ -411,6 +411,41 @@ class Status:
     """[(t0, t1)] s spans whose estimates were below min_confidence."""
 
 
+def no_field_note(prefix: str) -> str:
+    """The combined mode's words for a sensor with no magnetometer (a 6D IMU: nothing to combine
+    with; said, not refused), the same line from ``wimu process`` (no ``P/imu/mag`` topic) and
+    the orientation node (``NoFieldCheck``)."""
+    return (f'constraint mode combined: no field to combine with for {prefix or "/"} (no imu/mag): '
+            "its joints' heading from the constraint alone, as magfree")
+
+
+class NoFieldCheck:
+    """Live, combined mode: a sensor none of whose samples in its first ``learn_time`` s of
+    stamps (``Settings.mag_learn_time``, the span the combined mode learns the field over) came
+    with a magnetometer sample has no field to combine with; ``push`` is True once, then."""
+
+    __slots__ = ('learn_time', 'first', 'seen', 'said')
+
+    def __init__(self, learn_time: float = 3.0) -> None:
+        self.learn_time = learn_time
+        self.first: Optional[float] = None
+        self.seen = False
+        self.said = False
+
+    def push(self, stamp: float, has_mag: bool) -> bool:
+        if self.seen or self.said:
+            return False
+        if has_mag:
+            self.seen = True
+            return False
+        if self.first is None:
+            self.first = stamp
+        if stamp - self.first >= self.learn_time:
+            self.said = True
+            return True
+        return False
+
+
 class _MagCheck:
     """Norm and dip of one sensor's field against the values of its first seconds."""
 

@@ -13,7 +13,7 @@ far, and the line says which.
 from __future__ import annotations
 
 import math
-from typing import Optional
+from typing import Optional, Sequence
 
 import numpy as np
 
@@ -236,13 +236,14 @@ def dropped_first_note(topic: str, field: str, stamp_ns: int) -> str:
 
 
 def input_status(where: str, check: SampleCheck, clock_state: str, clock_notes: list[str],
-                 offset_s: Optional[float] = None, shift_ns: int = 0):
+                 offset_s: Optional[float] = None, shift_ns: int = 0, other_notes: Sequence[str] = ()):
     """The /diagnostics status of one sensor's input (the orientation node): WARN while a unit
-    note, a dropped sample or a clock of its own is there, else OK; never NaN.
+    note, a dropped sample, a clock of its own or an ``other_notes`` line (the combined mode
+    without a field, ``core.constraint.no_field_note``) is there, else OK; never NaN.
     ``clock_state``: 'not checked', 'deciding', 'receive clock', 'own clock', 'no receive clock'."""
     from .health import OK, WARN, HealthStatus
 
-    problems = check.notes + check.dropped_notes() + clock_notes
+    problems = check.notes + check.dropped_notes() + clock_notes + list(other_notes)
     level = WARN if problems else OK
     message = '; '.join(problems) if problems else f'REP 145 units, finite numbers; clock: {clock_state}'
     values = [('clock', clock_state),

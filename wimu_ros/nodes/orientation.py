@@ -130,6 +130,10 @@ class SensorTrack:
         self.corrector = corrector if corrector is not None and self.where in corrector.rank else None
         self.use_mag = (self.corrector is None or cfg['constraint_mode'] == 'combined'
                         or self.where in self.corrector.mag_prefixes)
+        self.field_check = (core_constraint.NoFieldCheck(self.corrector.s.mag_learn_time)
+                            if self.corrector is not None and cfg['constraint_mode'] == 'combined' else None)
+        """combined mode: no magnetometer sample in the first seconds: said once (WARN, /diagnostics)."""
+        self.no_field: list[str] = []
         self.pairer = Pairer()
         # the rate from the stamps; the fused filter waits for it (the mean methods do not use dt)
         self.gate = RateGate(self.where, float(cfg['rate_hz']) or None, hold=cfg['method'] == 'fused')
@@ -291,6 +295,9 @@ class SensorTrack:
             self.publish(imu, res, res.quat.tolist())
             return
         # a joint constraint: out in stamp order with the other sensors of the chain (core.constraint)
+        if self.field_check is not None and self.field_check.push(stamp * 1e-9, mag is not None):
+            self.no_field = [core_constraint.no_field_note(self.where)]  # the words of wimu process
+            self.log.warning(self.no_field[0])
         q6 = res.quat if res.quat6d is None else res.quat6d  # (None: the ecompass fallback, passed on as it is)
         released = self.corrector.push(self.where, stamp * 1e-9, q6.tolist(), res.quat.tolist(),
                                        res.mag_delta, mag, not res.fallback, (self, imu, res), (gyro, accel))
@@ -484,7 +491,7 @@ class OrientationNode(Node):
                 t.settle_clock(now)
                 state, notes, offset = t.clock_state()
                 found.append(units.input_status(t.where, t.check, state, notes, offset,
-                                                (t.clock.shift_ns or 0) if t.clock is not None else 0))
+                                                (t.clock.shift_ns or 0) if t.clock is not None else 0, t.no_field))
         for d in found:
             arr.status.append(DiagnosticStatus(level=bytes([d.level]), name=d.name, message=d.message,
                                                hardware_id='wimu_orientation',
