@@ -4,6 +4,7 @@ from __future__ import annotations
 import os
 import socket
 import threading
+import time
 import tty
 
 import numpy as np
@@ -353,3 +354,26 @@ def test_sf_link_gives_one_read_together_stamped_as_one():
         assert max(n for n, _ in col.reads) > 1, col.reads
     finally:
         link.stop()
+
+
+def test_sim_source_paces_from_its_first_sample_not_from_before_it_was_computed():
+    """source: sim: the first simulated session takes a while to compute (0.3-2 s on a busy
+    machine); pacing from before it, its first samples came as one burst stamped 0.1 ms apart
+    (a 100 Hz recording measured 112-151 Hz from its first second)."""
+    from wimu_ros.links.sim_link import SimLink
+
+    got = []
+    link = SimLink(lambda data, rx: got.append(rx), lambda level, msg: None, rate_hz=20.0)
+    sessions = link.sessions
+
+    def slow_first():
+        time.sleep(1.0)            # the first session's computation, made long
+        yield from sessions
+    link.sessions = slow_first()
+    link.start()
+    try:
+        assert wait_for(lambda: len(got) >= 20, 30)
+    finally:
+        link.stop()
+    first = np.array(got[:10])      # both sensors' frames: 5 ticks, 0.2 s at 20 Hz
+    assert first[-1] - first[0] > 0.15, np.diff(first)

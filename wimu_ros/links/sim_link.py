@@ -44,9 +44,11 @@ class SimLink:
             self._thread.join(timeout=2.0)
 
     def _run(self) -> None:
-        start = time.monotonic()
+        start = None   # paced from the first tick: the first session is still being computed now
         for session in prefetched(self.sessions, name='wimu-sim-chunks'):
             for t, data, _truth in session.ticks():
+                if start is None:
+                    start = time.monotonic() - t
                 delay = start + t - time.monotonic()
                 if delay > 0 and self._stop.wait(delay):
                     return
