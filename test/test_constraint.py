@@ -902,3 +902,51 @@ def test_no_field_check_says_once_after_the_learning_span_without_a_field():
     assert not any(late.push(10.0 + 0.01 * k, k == 250) for k in range(1000))
     assert cs.no_field_note('') == ('constraint mode combined: no field to combine with for / (no imu/mag): '
                                     "its joints' heading from the constraint alone, as magfree")
+
+
+def test_axes_refusals_counted_by_the_estimators_reason_code_with_the_same_words():
+    """AxesRefusals counts refused spans by the estimator's reason code (AxisEstimate.reason;
+    the summary's words from core.joint_axes.refusal_words), not by its message with the span
+    and the numbers stripped by a regex: the words are what that stripping gave (the old rule,
+    written out here), and the summary line is exact."""
+    import re
+    from wimu_ros.core import joint_axes as ja
+
+    def old_words(message):  # the rule this replaces
+        m = re.sub(r' between -?[0-9.]+ and -?[0-9.]+ s', '', message)
+        return re.sub(r'\s*\([^)]*\)', '', m).strip()
+
+    rng = np.random.default_rng(2)
+    n = 400
+    still = np.zeros((n, 3))
+    up = np.tile([0.0, 0.0, 9.81], (n, 1))
+    ident = np.tile([0.0, 0.0, 0.0, 1.0], (n, 1))
+    turning = rng.normal(0.0, 1.0, (n, 3))
+    cases = [  # (estimate, code): each refusal the estimators give on such data
+        (ja.estimate_hinge_axes(still[:5], still[:5], up[:5], up[:5], 100.0, t0=2.0), 'few_samples'),
+        (ja.estimate_elbow_axes(still[:5], still[:5], up[:5], up[:5], 100.0, t0=2.0), 'few_samples'),
+        (ja.estimate_hinge_axes(still, still, up, up, 100.0, t0=2.0), 'no_rotation'),
+        (ja.estimate_elbow_axes(still, still, up, up, 100.0, ident, ident, t0=2.0), 'little_motion'),
+        (ja.hinge_axes_still_parent(turning, Rotation.random(n, random_state=1).as_quat(), ident, t0=2.0),
+         'parent_turns'),
+        (ja.hinge_axes_still_parent(turning, ident, ident, t0=2.0), 'child_axes'),
+    ]
+    for est, code in cases:
+        assert not est.ok and est.reason == code, (est.reason, est.message)
+        assert ja.refusal_words(code, est.joint) == old_words(est.message), est.message
+    assert set(ja.REFUSALS) >= {c for _, c in cases}
+    # the words of the codes no data above gives, as the messages' own words
+    assert ja.refusal_words('little_motion', 'hinge') == old_words(
+        'too little motion between 0.0 and 20.0 s (excitation 0.05 < 0.25): move both segments about different axes')
+    assert ja.refusal_words('misfit', 'elbow') == old_words(
+        'the motion between 1.0 and 21.0 s does not fit a elbow joint (RMS residual 0.3 > 0.2)')
+    assert ja.refusal_words('no_finite', 'hinge') == 'no finite estimate'
+    r = cs.AxesRefusals()
+    for t0, (est, code) in zip((2.0, 26.0, 50.0), (cases[3], cases[1], cases[3])):
+        r.add(t0, t0 + 20.0, f'axes not estimated yet: {est.message}', est.excitation, est.reason,
+              ja.refusal_words(est.reason, 'elbow'))
+    r.add(74.0, 94.0, 'axis estimation failed: boom', None, 'failed', 'axis estimation failed: boom')
+    assert r.summary(2.0) == ('refused for 4 spans, 0.0-92.0 s: too little motion: flex and pronate the elbow while '
+                              'moving the upper arm (2 spans, excitation 0.00-0.00 < 0.25); too few samples (1 span, '
+                              'excitation 0.00-0.00 < 0.25); axis estimation failed: boom (1 span)')
+    assert r.first_line(2.0) == ('the joint axes not estimated from 0.0-20.0 s: ' + cases[3][0].message)

@@ -85,13 +85,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import re
 from bisect import bisect_left
 from collections import deque
 from itertools import chain
 from operator import itemgetter
 from dataclasses import dataclass, field
-from typing import Any, Callable, Optional, Sequence
+from typing import Any, Callable, NamedTuple, Optional, Sequence
 
 import numpy as np
 
@@ -533,8 +532,20 @@ AXES_SUMMARY_PERIOD = 300.0
 20 s span refused) then says so once at the first span and once every 5 minutes, not for each
 span (about 165 an hour)."""
 
-_SPAN = re.compile(r' between -?[0-9.]+ and -?[0-9.]+ s')
-_PARENS = re.compile(r'\s*\([^)]*\)')
+class AxesOutcome(NamedTuple):
+    """One span's joint-axis estimate as the joint takes it (``JointEstimator._axes_from``, on
+    the worker)."""
+
+    ok: bool
+    axis_a: Optional[tuple]
+    axis_b: Optional[tuple]
+    message: str
+    excitation: Optional[float] = None
+    reason: str = ''
+    """refused: the estimator's code (``core.joint_axes.REFUSALS``), or ``failed`` /
+    ``unavailable``; '' when ok."""
+    words: str = ''
+    """refused: the reason's words, without the span and the numbers (what a summary says)."""
 
 
 @dataclass
@@ -549,17 +560,19 @@ class AxesRefusals:
     t_end: float = 0.0
     """the last refused span's end (stamp s)."""
     reasons: dict = field(default_factory=dict)
-    """reason -> [spans, smallest excitation, largest excitation] (excitation None: not measured)."""
+    """reason code -> [spans, smallest excitation, largest excitation, words] (excitation None: not
+    measured), in the order first refused."""
     said_at: Optional[float] = None
     """stamp of the refusal the live node last summarised (``due``)."""
 
-    def add(self, t0: float, t1: float, message: str, excitation: Optional[float]) -> None:
+    def add(self, t0: float, t1: float, message: str, excitation: Optional[float], reason: str, words: str) -> None:
+        """A refused span: its message (the first is said as it is), the estimator's reason code
+        (``AxesOutcome.reason``, what the spans are counted by) and its words."""
         self.count += 1
         if self.first is None:
             self.first = (t0, t1, message)
         self.t_end = t1
-        reason = _PARENS.sub('', _SPAN.sub('', message.removeprefix('axes not estimated yet: '))).strip()
-        r = self.reasons.setdefault(reason, [0, None, None])
+        r = self.reasons.setdefault(reason, [0, None, None, words])
         r[0] += 1
         if excitation is not None and math.isfinite(excitation):
             r[1] = excitation if r[1] is None else min(r[1], excitation)
@@ -575,9 +588,9 @@ class AxesRefusals:
         """'refused for N spans, 0.0-140.0 s: REASON (N spans, excitation lo-hi < min)'."""
         from .joint_axes import MIN_EXCITATION
         parts = []
-        for reason, (n, lo, hi) in self.reasons.items():
+        for n, lo, hi, words in self.reasons.values():
             exc = '' if lo is None else f', excitation {lo:.2f}-{hi:.2f} < {MIN_EXCITATION:g}'
-            parts.append(f'{reason} ({n} span{"s" if n != 1 else ""}{exc})')
+            parts.append(f'{words} ({n} span{"s" if n != 1 else ""}{exc})')
         return (f'refused for {self.count} span{"s" if self.count != 1 else ""}, '
                 f'{max(0.0, self.first[0] - origin):.1f}-{max(0.0, self.t_end - origin):.1f} s: ' + '; '.join(parts))
 
@@ -714,16 +727,17 @@ class JointEstimator:
         job, self._axes_job = self._axes_job, None
         done = job.done()
         try:
-            ok, axis_a, axis_b, message, excitation = job.result()
+            out = job.result()
         except Exception as exc:  # the worker was stopped (the node is shutting down)
-            ok, axis_a, axis_b, message, excitation = False, None, None, f'axis estimation failed: {exc!r}', None
+            out = AxesOutcome(False, None, None, f'axis estimation failed: {exc!r}', None, 'failed',
+                              f'axis estimation failed: {type(exc).__name__}')
         backlog, self._backlog = self._backlog, []
-        if ok:
-            self.axis_a, self.axis_b = axis_a, axis_b
+        if out.ok:
+            self.axis_a, self.axis_b = out.axis_a, out.axis_b
             self._backfill(backlog)
-            self.axes_message = message + ('' if done else ' (the chain waited for it)')
+            self.axes_message = out.message + ('' if done else ' (the chain waited for it)')
             return
-        self.refusals.add(*self._axes_span, message, excitation)
+        self.refusals.add(*self._axes_span, out.message, out.excitation, out.reason, out.words)
         # while no axes are known the status (diagnostics WARN) says how it stands
         self.axes_message = ('no joint axes yet: '
                              + self.refusals.summary(self._axes_span[0] if self.t_origin is None else self.t_origin)
@@ -740,11 +754,12 @@ class JointEstimator:
         for r in rows:
             self._pair(r[0], r[5], r[6], None)
 
-    def _axes_from(self, rows: list) -> tuple[bool, Optional[tuple], Optional[tuple], str, Optional[float]]:
-        """(ok, axis A, axis B, message, excitation) from the collected rows (pure: runs on a worker)."""
+    def _axes_from(self, rows: list) -> AxesOutcome:
+        """The estimate from the collected rows (pure: runs on a worker)."""
         est = _axes_estimator(self.spec.kind)
         if est is None:
-            return False, None, None, 'axes not given and core.joint_axes is not available', None
+            words = 'axes not given and core.joint_axes is not available'
+            return AxesOutcome(False, None, None, words, None, 'unavailable', words)
         arr = [np.array([r[k] for r in rows], dtype=float) for k in range(1, 7)]
         # the rate of these samples from their stamps (core.rate); the configured one if they cannot tell
         rate = estimate_rate(np.array([r[0] for r in rows], dtype=float)) or self.rate_hz
@@ -752,7 +767,8 @@ class JointEstimator:
             res = est(arr[0], arr[1], arr[2], arr[3], rate, quat_a=arr[4], quat_b=arr[5],
                       t0=rows[0][0] - (rows[0][0] if self.t_origin is None else self.t_origin))
         except Exception as exc:  # the estimator refused this data: try the next span
-            return False, None, None, f'axis estimation failed: {exc}', None
+            return AxesOutcome(False, None, None, f'axis estimation failed: {exc}', None, 'failed',
+                               f'axis estimation failed: {exc}')
         still = None
         if not res.ok and self.spec.kind == 'hinge':
             still = self._still_parent_axes(rows, arr, rate, res)
@@ -768,11 +784,13 @@ class JointEstimator:
                 if float(za @ zb) < -HINGE_SIGN_AGREEMENT * 0.5 * float(za @ za + zb @ zb):
                     jb = -jb
             axis_a, axis_b = tuple(float(x) for x in ja), tuple(float(x) for x in jb)
-            return True, axis_a, axis_b, (f'axes estimated: A {np.round(axis_a, 3).tolist()}, '
-                                          f'B {np.round(axis_b, 3).tolist()} (rms {res.rms_residual:.3g})'
-                                          + (f'; {res.message}' if res.message else '')
-                                          + ('; a constant heading offset may remain' if still else '')), None
-        return False, None, None, f'axes not estimated yet: {res.message}', float(res.excitation)
+            return AxesOutcome(True, axis_a, axis_b, (f'axes estimated: A {np.round(axis_a, 3).tolist()}, '
+                                                      f'B {np.round(axis_b, 3).tolist()} (rms {res.rms_residual:.3g})'
+                                                      + (f'; {res.message}' if res.message else '')
+                                                      + ('; a constant heading offset may remain' if still else '')))
+        from .joint_axes import refusal_words
+        return AxesOutcome(False, None, None, f'axes not estimated yet: {res.message}', float(res.excitation),
+                           res.reason, refusal_words(res.reason, self.spec.kind))
 
     def _still_parent_axes(self, rows: list, arr: list, rate: float, res: Any) -> Any:
         """A hinge refused for too little excitation whose parent hardly turns (a pendulum's

@@ -163,6 +163,31 @@ class AxisEstimate:
     direction (``SE_WINDOW`` of residual autocorrelation counted: soft-tissue wobble is not white
     noise); None for the hinge and where nothing was fitted. The error of one estimate is about
     this per direction: with 3 deg RMS soft tissue and 20 s of fast motion about 1 deg."""
+    reason: str = ''
+    """Why not ok, as a code of ``REFUSALS`` ('' when ok): what a summary of many refused
+    spans counts them by (``core.constraint.AxesRefusals``; its words: ``refusal_words``)."""
+
+
+REFUSALS = {
+    'few_samples': 'too few samples',
+    'no_rotation': 'too little motion',
+    'little_motion': 'too little motion: {advice}',
+    'no_finite': 'no finite estimate',
+    'misfit': 'the motion does not fit a {joint} joint',
+    'parent_turns': 'the parent turns: not a still parent',
+    'child_axes': 'the child does not turn about one axis',
+    'axis_moves': 'the axis seen from A moves',
+}
+"""Reason code of a refused estimate (``AxisEstimate.reason``) -> its words without the span and
+the numbers (the message says those): a summary of many spans counts them by the code."""
+ADVICE = {'hinge': 'move both segments about different axes',
+          'elbow': 'flex and pronate the elbow while moving the upper arm'}
+"""What to do about too little motion, per joint (in the message and the summary)."""
+
+
+def refusal_words(reason: str, joint: str) -> str:
+    """The words of a reason code (``REFUSALS``) for this joint."""
+    return REFUSALS[reason].format(joint=joint, advice=ADVICE[joint])
 
 
 # ------------------------------------------------------------------ helpers
@@ -222,11 +247,12 @@ def _span(t0: float, rate: float, idx: np.ndarray, n: int) -> tuple[float, float
     return t0, t0 + max(n - 1, 0) / rate
 
 
-def _fail(joint: str, msg: str, span: tuple[float, float], axes=None, rms: float = 0.0,
+def _fail(joint: str, reason: str, msg: str, span: tuple[float, float], axes=None, rms: float = 0.0,
           excitation: float = 0.0, **extra) -> AxisEstimate:
+    """A refused estimate: ``reason`` a code of ``REFUSALS``, ``msg`` the line naming the span."""
     a, b = NOMINAL[joint] if axes is None else axes
     return AxisEstimate(np.array(a, float), np.array(b, float), float(rms), float(excitation), False, msg,
-                        float(span[0]), float(span[1]), joint, **extra)
+                        float(span[0]), float(span[1]), joint, reason=reason, **extra)
 
 
 def _where(span: tuple[float, float]) -> str:
@@ -446,11 +472,12 @@ def estimate_hinge_axes(gyr_a, gyr_b, acc_a, acc_b, rate_hz, quat_a=None, quat_b
     inp = _Inputs.check(gyr_a, gyr_b, acc_a, acc_b, rate_hz, quat_a, quat_b, t0)
     ga, gb, fa, fb, rate, good, idx, span = inp.ga, inp.gb, inp.fa, inp.fb, inp.rate, inp.good, inp.idx, inp.span
     if idx.size < MIN_SAMPLES:
-        return _fail('hinge', f'too few samples {_where(span)} ({idx.size} finite, need {MIN_SAMPLES})', span)
+        return _fail('hinge', 'few_samples', f'too few samples {_where(span)} ({idx.size} finite, need {MIN_SAMPLES})',
+                     span)
     use = _stride(idx)
     sa, sb = ga[use], gb[use]
     if not np.any(np.linalg.norm(sa, axis=1) > 1e-6) or not np.any(np.linalg.norm(sb, axis=1) > 1e-6):
-        return _fail('hinge', f'too little motion {_where(span)} (no rotation seen)', span)
+        return _fail('hinge', 'no_rotation', f'too little motion {_where(span)} (no rotation seen)', span)
     best = None
     for ja0, jb0 in _hinge_starts(sa, sb):
         ja, jb, sol = _hinge_fit(sa, sb, ja0, jb0)
@@ -547,21 +574,23 @@ def hinge_axes_still_parent(gyr_b, quat_a, quat_b, delta=None, axis_b_hint=None,
     idx = np.flatnonzero(good)
     span = _span(float(t0), rate, idx, n)
     if idx.size < MIN_SAMPLES:
-        return _fail('hinge', f'too few samples {_where(span)} ({idx.size} finite, need {MIN_SAMPLES})', span)
+        return _fail('hinge', 'few_samples', f'too few samples {_where(span)} ({idx.size} finite, need {MIN_SAMPLES})',
+                     span)
     Ra = Rotation.from_quat(qa[idx]).as_matrix()
     Rb = Rotation.from_quat(qb[idx]).as_matrix()
     up = _unit(Ra[:, 2, :])  # the world vertical in A's frame
     tilt = np.degrees(np.arccos(np.clip(up @ _unit(np.mean(up, axis=0)), -1.0, 1.0)))
     tilt_rms = float(np.sqrt(np.mean(tilt ** 2)))
     if tilt_rms > STILL_PARENT_TILT_DEG:
-        return _fail('hinge', f'the parent turns {_where(span)} (its vertical {tilt_rms:.1f} deg RMS from '
-                     f'its mean > {STILL_PARENT_TILT_DEG:g}): not a still parent', span)
+        return _fail('hinge', 'parent_turns', f'the parent turns {_where(span)} (its vertical {tilt_rms:.1f} deg '
+                     f'RMS from its mean > {STILL_PARENT_TILT_DEG:g}): not a still parent', span)
     g = gb[idx]
     w, V = np.linalg.eigh(g.T @ g / len(g))
     jb = V[:, -1]
     share = float(w[-1] / max(float(np.sum(w)), 1e-18))
     if share < CHILD_AXIS_SHARE or math.sqrt(max(float(w[-1]), 0.0)) < CHILD_AXIS_MIN_RATE:
-        return _fail('hinge', f'the child does not turn about one axis {_where(span)} (share {share:.2f} '
+        return _fail('hinge', 'child_axes', f'the child does not turn about one axis {_where(span)} '
+                     f'(share {share:.2f} '
                      f'< {CHILD_AXIS_SHARE:g} or RMS rate {math.sqrt(max(float(w[-1]), 0.0)):.2f} < '
                      f'{CHILD_AXIS_MIN_RATE:g} rad/s)', span)
     if axis_b_hint is not None and float(np.asarray(axis_b_hint, float) @ jb) < 0:
@@ -570,7 +599,8 @@ def hinge_axes_still_parent(gyr_b, quat_a, quat_b, delta=None, axis_b_hint=None,
     m = np.mean(np.einsum('nji,nj->ni', Ra, world_b), axis=0)  # R_a^T Rz(delta) R_b j_b, averaged
     agree = float(np.linalg.norm(m))
     if agree < 0.9:
-        return _fail('hinge', f'the axis seen from A moves {_where(span)} (mean length {agree:.2f} < 0.9)', span)
+        return _fail('hinge', 'axis_moves', f'the axis seen from A moves {_where(span)} '
+                     f'(mean length {agree:.2f} < 0.9)', span)
     ja = m / agree
     how = 'the relative heading taken as right there'
     inv = None if mag_a is None else _axis_from_invariants(jb, ja, *(
@@ -620,15 +650,13 @@ def _verdict(joint: str, ja, jb, rms: float, excitation: float, span, note: str 
     """The estimate, or ok=False when not finite, too little excited or a misfit
     (``misfit``: (value, limit, what it is); None: the RMS residual against MAX_MISFIT)."""
     if not (np.all(np.isfinite(ja)) and np.all(np.isfinite(jb)) and math.isfinite(rms)):
-        return _fail(joint, f'no finite estimate {_where(span)}', span, **extra)
+        return _fail(joint, 'no_finite', f'no finite estimate {_where(span)}', span, **extra)
     if excitation < MIN_EXCITATION:
-        msg = (f'too little motion {_where(span)} (excitation {excitation:.2f} < {MIN_EXCITATION:g}): '
-               + ('move both segments about different axes' if joint == 'hinge'
-                  else 'flex and pronate the elbow while moving the upper arm'))
-        return _fail(joint, msg, span, (ja, jb), rms, excitation, **extra)
+        msg = f'too little motion {_where(span)} (excitation {excitation:.2f} < {MIN_EXCITATION:g}): {ADVICE[joint]}'
+        return _fail(joint, 'little_motion', msg, span, (ja, jb), rms, excitation, **extra)
     value, limit, what = (rms, MAX_MISFIT[joint], 'RMS residual') if misfit is None else misfit
     if value > limit:
-        return _fail(joint, f'the motion {_where(span)} does not fit a {joint} joint ({what} '
+        return _fail(joint, 'misfit', f'the motion {_where(span)} does not fit a {joint} joint ({what} '
                      f'{value:.3g} > {limit:g})', span, (ja, jb), rms, excitation, **extra)
     return AxisEstimate(ja, jb, rms, excitation, True, note, float(span[0]), float(span[1]), joint, **extra)
 
@@ -799,7 +827,8 @@ def estimate_elbow_axes(gyr_a, gyr_b, acc_a, acc_b, rate_hz, quat_a=None, quat_b
     ga, gb, fa, fb, rate, good, idx, span = inp.ga, inp.gb, inp.fa, inp.fb, inp.rate, inp.good, inp.idx, inp.span
     n = len(ga)
     if idx.size < MIN_SAMPLES:
-        return _fail('elbow', f'too few samples {_where(span)} ({idx.size} finite, need {MIN_SAMPLES})', span)
+        return _fail('elbow', 'few_samples', f'too few samples {_where(span)} ({idx.size} finite, need {MIN_SAMPLES})',
+                     span)
     Ra_all, Rb_all = inp.rotations()
     use = _stride(idx)
     Ra, Rb = Ra_all[use], Rb_all[use]
@@ -807,8 +836,8 @@ def estimate_elbow_axes(gyr_a, gyr_b, acc_a, acc_b, rate_hz, quat_a=None, quat_b
     rel = Rotation.from_matrix(np.swapaxes(Ra, 1, 2) @ Rb)
     spread = float(np.sqrt(np.mean((rel.mean().inv() * rel).magnitude() ** 2)))
     if spread < MIN_JOINT_MOTION:
-        return _fail('elbow', f'too little motion {_where(span)} (the joint turned {math.degrees(spread):.1f} deg '
-                     f'RMS): flex and pronate the elbow while moving the upper arm', span)
+        return _fail('elbow', 'little_motion', f'too little motion {_where(span)} (the joint turned '
+                     f'{math.degrees(spread):.1f} deg RMS): {ADVICE["elbow"]}', span)
     starts = []
     for d in np.radians(np.arange(0.0, 360.0, 30.0)):
         for e in np.eye(3):
