@@ -60,16 +60,17 @@ with open(sys.argv[1], 'w') as f:
 so the child's ru_maxrss is its own peak, not the size of whoever started the benchmark."""
 
 
-def measured_run(cmd: list[str], env: Optional[dict] = None) -> dict:
-    """Run ``cmd`` (through ``LAUNCHER``); wall seconds, peak RSS (KiB) of that child, exit
-    status, stderr tail."""
+def measured_run(cmd: list[str], env: Optional[dict] = None, cwd: Optional[Path] = None,
+                 tail_chars: int = 2000) -> dict:
+    """Run ``cmd`` (through ``LAUNCHER``, in ``cwd``); wall seconds, peak RSS (KiB) of that child,
+    CPU seconds, exit status, the last ``tail_chars`` of its stderr."""
     with tempfile.TemporaryDirectory(prefix='wimu-bench-run-') as tmp, \
             tempfile.TemporaryFile() as err:
         result = Path(tmp) / 'rusage.json'
-        p = subprocess.run([sys.executable, '-I', '-c', LAUNCHER, str(result), *cmd], env=env,
+        p = subprocess.run([sys.executable, '-I', '-c', LAUNCHER, str(result), *cmd], env=env, cwd=cwd,
                            stdout=subprocess.DEVNULL, stderr=err, check=False)
         err.seek(0)
-        tail = err.read().decode(errors='replace')[-2000:]
+        tail = err.read().decode(errors='replace')[-tail_chars:]
         if not result.exists():
             return {'seconds': 0.0, 'peak_rss_kib': 0, 'cpu_seconds': 0.0,
                     'returncode': p.returncode, 'stderr': tail + '\nlauncher failed'}

@@ -66,6 +66,8 @@ LATENCY = 0.004
 """s: each message's receive (log) time after its sample (plus up to 1 ms of jitter)."""
 SKIP_S = 10.0
 G = 9.80665
+MAG_OWN_STAMP = 1_000_000
+"""ns: a slower magnetometer's messages (``Case.mag_every``) stamped this long after their IMU sample."""
 
 
 @dataclass(frozen=True)
@@ -106,6 +108,14 @@ class Case:
     estimate_axes: bool = False
     smooth: bool = True
     extra: tuple = ()
+    storage: str = 'sqlite3'
+    """the bag's storage: 'sqlite3' or 'mcap' (what ``ros2 bag record`` writes by default since Iron)."""
+    mag_every: int = 1
+    """a MagneticField message with every n-th IMU sample only (a slower magnetometer), stamped
+    ``MAG_OWN_STAMP`` after it (its own sampling instants); 1: one with each sample, same stamp."""
+    nan_every: int = 0
+    """NaN in the gyro of every n-th message of each sensor (A's at 0, n, 2n ..., B's half a step
+    later); 0: none."""
 
 
 CASES = (
@@ -252,7 +262,11 @@ def write_bag(path: Path, case: Case, rec: Recording) -> None:
             if k == 1 and case.dup_every and i % case.dup_every == 0:
                 rows.append((int(logs[j]) + 100_000, k, i))
     rows.sort()
-    with Writer(path, version=8) as w:
+    kw = {}
+    if case.storage != 'sqlite3':
+        from rosbags.rosbag2 import StoragePlugin
+        kw['storage_plugin'] = StoragePlugin[case.storage.upper()]
+    with Writer(path, version=8, **kw) as w:
         conns = {}
         for k, p in enumerate(rec.prefixes):
             conns[k, 'imu'] = w.add_connection(f'{p}/{case.topic}', IMU, typestore=ts)
@@ -260,6 +274,8 @@ def write_bag(path: Path, case: Case, rec: Recording) -> None:
                 conns[k, 'mag'] = w.add_connection(f'{p}/imu/mag', MAG, typestore=ts)
         for log, k, i in rows:
             g, a, m = (s[i] for s in rec.signals[k])
+            if case.nan_every and (i + k * (case.nan_every // 2)) % case.nan_every == 0:
+                g = np.full(3, np.nan)
             st = int(rec.header_ns[k][i])
             frame = case.frames[k] if case.frames is not None else rec.prefixes[k].rsplit('/', 1)[-1]
             h = T['std_msgs/msg/Header'](stamp=T['builtin_interfaces/msg/Time'](
@@ -277,7 +293,12 @@ def write_bag(path: Path, case: Case, rec: Recording) -> None:
                          angular_velocity_covariance=np.zeros(9), linear_acceleration=v3(a),
                          linear_acceleration_covariance=np.zeros(9))
             w.write(conns[k, 'imu'], log, ts.serialize_cdr(msg, IMU))
-            if case.mag:
+            if case.mag and i % case.mag_every == 0:
+                if case.mag_every > 1:
+                    h = T['std_msgs/msg/Header'](stamp=T['builtin_interfaces/msg/Time'](
+                        sec=(st + MAG_OWN_STAMP) // 1_000_000_000, nanosec=(st + MAG_OWN_STAMP) % 1_000_000_000),
+                        frame_id=frame)
+                    log += MAG_OWN_STAMP
                 w.write(conns[k, 'mag'], log, ts.serialize_cdr(T[MAG](
                     header=h, magnetic_field=v3(m), magnetic_field_covariance=np.zeros(9)), MAG))
 
@@ -466,6 +487,178 @@ def run_live(case: Case, seed: int, work: Path) -> tuple[list[float], dict, str]
     return e, info, str(log)
 
 
+# ------------------------------------------------ README 'Recordings from other labs: what wimu process takes'
+
+@dataclass(frozen=True)
+class LabRow:
+    """One row of README's table "Recordings from other labs: what ``wimu process`` takes":
+    ``groups`` of (Case, seed) cells, each its own bag and ``wimu process`` run; the values of a
+    group are joined by ', ' (its seeds), the groups by ' / '. ``small``: in ``--small`` too
+    (each recording cut to ``SMALL_S``)."""
+
+    label: str
+    groups: tuple
+    small: bool = False
+
+
+def _cell(name: str, seed: int = 0, **kw) -> tuple:
+    return Case(name, **kw), seed
+
+
+def _gap_cells(t0: float, t1: float, seeds: tuple) -> tuple:
+    """2 s / 3 s gaps of both / of B / of A, one cell per seed."""
+    whos = (('both', (0, 1)), ('B', (1,)), ('A', (0,)))
+    return tuple(tuple(_cell(f'{name} out {t0:g}-{t1:g} s', seed, gaps=tuple((t0, t1, k) for k in ks))
+                       for seed in seeds) for name, ks in whos)
+
+
+SMALL_S = 20.0
+"""s: each recording's length in ``--small`` (scored after SKIP_S)."""
+_MIN30 = cb.Condition('30 min', duration=1800.0, seeds=1)
+OTHER_LABS = (
+    LabRow('plain (one clock, data_raw + mag, SQLite)', ((_cell('plain'),),), small=True),
+    LabRow('MCAP / only imu/data (its own orientation in it) / own orientation beside data_raw / frame_id '
+           '`imu_link` for both',
+           ((_cell('MCAP', storage='mcap'),), (_cell('imu/data only', topic='imu/data', own_orientation=True),),
+            (_cell('own orientation in data_raw', own_orientation=True),),
+            (_cell('frame_id imu_link', frames=('imu_link',) * 3),)), small=True),
+    LabRow("B's clock 3 s ahead (receive times right)", ((_cell('B +3 s', clocks=((0.0, 0.0), (3.0, 0.0))),),),
+           small=True),
+    LabRow("B's clock 3 s ahead and 3000 ppm fast (0.18 s over the 60 s)",
+           ((_cell('B +3 s 3000 ppm', clocks=((0.0, 0.0), (3.0, 3000.0))),),)),
+    LabRow("30 min, B's clock 2 s ahead and 0 / 50 / 200 ppm fast, a 20 s still span (600-620 s)",
+           tuple((_cell(f'30 min, B +2 s {ppm:g} ppm', base=_MIN30, clocks=((0.0, 0.0), (2.0, ppm)),
+                        rests=((600.0, 620.0),)),) for ppm in (0.0, 50.0, 200.0))),
+    LabRow('B out 25-30 s', ((_cell('B out 25-30 s', gaps=((25.0, 30.0, 1),)),),)),
+    LabRow('A out 25-30 s (scored where both have samples)', ((_cell('A out 25-30 s', gaps=((25.0, 30.0, 0),)),),)),
+    LabRow('both out 20-22 s, then B 40-41 s', ((_cell('both 2 s, B 1 s', gaps=(
+        (20.0, 22.0, 0), (20.0, 22.0, 1), (40.0, 41.0, 1))),),)),
+    LabRow('2 s gaps (30-32 s) of both / of B / of A, seeds 1 and 2', _gap_cells(30.0, 32.0, (1, 2))),
+    LabRow('3 s gaps (30-33 s) of both / of B / of A, seeds 0 and 1', _gap_cells(30.0, 33.0, (0, 1))),
+    LabRow('A at 100 Hz, B at 120 Hz / 400 Hz with the magnetometer at 100 Hz (every 4th sample, stamped 1 ms '
+           'after it)', ((_cell('100 / 120 Hz', rates=(100.0, 120.0)),),
+                         (_cell('400 Hz, mag every 4th', base=cb.Condition('400 Hz', rate_hz=400.0), mag_every=4),))),
+    LabRow("B's messages: duplicate stamps every 50th / every 50th pair swapped",
+           ((_cell('dup 50', dup_every=50),), (_cell('swap 50', swap_every=50),))),
+    LabRow("NaN in the gyro of every 500th sample (A's and B's at different ones)",
+           ((_cell('NaN gyro 500', nan_every=500),),)),
+    # the paragraph "Not fixed" under the table
+    LabRow('gyro bias up to 2 deg/s per axis (0.5 in the other rows)', ((_cell('bias 2', gyro_bias_deg=2.0),),)),
+    LabRow('axes estimated (first 20 s), the start held (`--reference-window 0 2`)',
+           ((_cell('axes estimated, held', estimate_axes=True, extra=('--reference-window', '0', '2')),),)),
+    LabRow('10 min, a 20 s still span (300-320 s), axes estimated',
+           ((_cell('10 min, still, estimated', base=cb.Condition('10 min', duration=600.0, seeds=1),
+                   rests=((300.0, 320.0),), estimate_axes=True),),)),
+)
+"""``--other-labs``: README's table, every cell 60 s at 100 Hz of constraint.py's hinge motion (axes
+given, magfree, the causal ``wimu process``) unless its row says otherwise."""
+
+
+def lab_cell(case: Case, seed: int, work: Path, checkouts: dict) -> dict:
+    """One cell: the bag written once, then ``wimu process`` of each checkout (name -> repository),
+    each run by benchmarks/memory.py's launcher (its CPU seconds and peak RSS its own)."""
+    import memory
+    rec = make(case, seed)
+    src = work / 'in.bag'
+    write_bag(src, case, rec)
+    out = {}
+    for name, repo in checkouts.items():
+        dst = work / f'out_{name}.bag'
+        run = memory.measured_run(command(case, rec, src, dst, False), dict(os.environ, PYTHONPATH=str(repo)),
+                                  cwd=repo, tail_chars=1_000_000)
+        rc, err = run['returncode'], run['stderr']
+        got = {'exit': rc, 'cpu_s': run['cpu_seconds'], 'peak_rss_mib': run['peak_rss_kib'] / 1024.0,
+               'warnings': [ln for ln in err.splitlines() if 'warning' in ln],
+               'samples': [len(t) for t in rec.true_t]}
+        if rc:
+            got.update(rmse=float('nan'), said=(err.strip().splitlines() or [''])[-1][:300])
+        else:
+            e, info = score_ours(rec, dst)
+            got.update(rmse=e[0], info=info)
+        out[name] = got
+    return out
+
+
+def _lab_text(cells: list) -> str:
+    if cells[0]['exit']:
+        return f'exit {cells[0]["exit"]}'
+    return ', '.join('exit %d' % c['exit'] if c['exit'] else f'{c["rmse"]:.2f}' for c in cells)
+
+
+def _git(repo: Path) -> str:
+    r = subprocess.run(['git', '-C', str(repo), 'rev-parse', '--short', 'HEAD'], capture_output=True, text=True)
+    return r.stdout.strip() or '?'
+
+
+def other_labs(small: bool = False, rows: Optional[str] = None, before: Optional[Path] = None,
+               progress=None) -> dict:
+    """README's table "Recordings from other labs": each cell's bag through ``wimu process`` of this
+    checkout (and of ``before``, another checkout), progress on stderr. Returns the rows' results."""
+    import time
+    progress = progress or (lambda text: print(text, file=sys.stderr, flush=True))
+    checkouts = {'now': REPO} | ({'before': Path(before).resolve()} if before else {})
+    todo = [r for r in OTHER_LABS if (r.small or not small) and (not rows or rows in r.label)]
+    total = sum(len(g) for r in todo for g in r.groups)
+    t_start, done, result = time.monotonic(), 0, {}
+    for r in todo:
+        groups = []
+        for g in r.groups:
+            cells = []
+            for case, seed in g:
+                if small:
+                    case = replace(case, base=replace(case.base, duration=SMALL_S))
+                done += 1
+                progress(f'[{done}/{total}] {r.label[:60]}: {case.name}, seed {seed}, {case.base.duration:g} s ...')
+                t0 = time.monotonic()
+                with tempfile.TemporaryDirectory(prefix='wimu-other-labs-') as tmp:
+                    cell = lab_cell(case, seed, Path(tmp), checkouts)
+                cells.append(cell)
+                progress('    ' + '; '.join(f'{k}: {"exit %d" % c["exit"] if c["exit"] else "%.2f deg" % c["rmse"]}'
+                                            f' ({c["cpu_s"]:.1f} s CPU, {c["peak_rss_mib"]:.0f} MiB)'
+                                            for k, c in cell.items())
+                         + f'; {time.monotonic() - t0:.0f} s, {(time.monotonic() - t_start) / 60:.1f} min in all')
+            groups.append(cells)
+        result[r.label] = groups
+    return result
+
+
+def print_other_labs(result: dict, before: Optional[Path], load: tuple) -> None:
+    names = ['before', 'now'] if before else ['now']
+    day, t0 = _utc(load[0])
+    print(f'Measured {day} {t0}-{_utc(load[1])[1]} UTC, load average {load[2]:.1f}-{load[3]:.1f} '
+          f'({os.cpu_count()} CPUs; accuracy does not depend on it), main {_git(REPO)}'
+          + (f', before: {_git(Path(before))}' if before else '') + ':')
+    print()
+    print('| recording | ' + ' | '.join(names) + ' |')
+    print('|---|' + '---|' * len(names))
+    for label, groups in result.items():
+        print(f'| {label} | ' + ' | '.join(' / '.join(_lab_text([c[n] for c in g]) for g in groups)
+                                            for n in names) + ' |')
+    print()
+    for label, groups in result.items():
+        for g in groups:
+            for cell in g:
+                for n in names:
+                    c = cell[n]
+                    for w in dict.fromkeys(c['warnings']):
+                        print(f'  {n}: {label[:40]}: {w[:240]}')
+                    if c['exit']:
+                        print(f'  {n}: {label[:40]}: exit {c["exit"]}: {c["said"]}')
+                    elif not c['info']['finite']:
+                        print(f'  {n}: {label[:40]}: NON-FINITE output')
+    long = [(label, n, c) for label, groups in result.items() for g in groups for cell in g for n, c in cell.items()
+            if 'info' in c and max(c['info']['outputs']) > 50_000]
+    for label, n, c in long:
+        print(f'  {n}: {label[:50]}: wimu process {c["cpu_s"]:.1f} s CPU, peak RSS {c["peak_rss_mib"]:.0f} MiB '
+              f'(outputs {c["info"]["outputs"]})')
+
+
+def _utc(t: float) -> tuple[str, str]:
+    """(date, HH:MM) UTC of a time.time()."""
+    import time
+    return time.strftime('%Y-%m-%d', time.gmtime(t)), time.strftime('%H:%M', time.gmtime(t))
+
+
 def _rms(v) -> str:
     a = np.array(v, float)
     if a.size == 0:
@@ -483,7 +676,21 @@ def main(argv=None) -> int:
     ap.add_argument('--live', action='store_true', help=f'also live: {", ".join(LIVE_CASES)} (seed 0, real time)')
     ap.add_argument('--json', metavar='FILE')
     ap.add_argument('--no-matrix', action='store_true', help='only the live cases')
+    ap.add_argument('--other-labs', action='store_true', help="README's table 'Recordings from other labs: what "
+                    "wimu process takes' (OTHER_LABS; markdown on stdout, progress on stderr); not the matrix")
+    ap.add_argument('--small', action='store_true', help=f'--other-labs: only its first rows, {SMALL_S:g} s each')
+    ap.add_argument('--before', metavar='CHECKOUT', type=Path,
+                    help='--other-labs: also run each bag through the wimu process of this checkout (a column)')
     args = ap.parse_args(argv)
+    if args.other_labs:
+        import time
+        t0, l0 = time.time(), os.getloadavg()[0]
+        res = other_labs(args.small, args.rows, args.before)
+        l1 = os.getloadavg()[0]
+        print_other_labs(res, args.before, (t0, time.time(), min(l0, l1), max(l0, l1)))
+        if args.json:
+            Path(args.json).write_text(json.dumps(res, indent=1, default=str))
+        return 0
     result: dict = {}
     load0 = os.getloadavg()[0]
     if args.live:

@@ -92,3 +92,32 @@ def test_live_driver_counts_only_this_runs_driver():
     other_arm = [status('/left_arm/wimu_driver: upper_arm', 'node 1', 7),
                  status('wimu_driver: forearm', 'node 9', 3)]
     assert live.driver_counts(other_arm, sensors) == {}
+
+
+def test_robust_other_labs_small_mode(tmp_path):
+    """benchmarks/robust.py --other-labs --small: README's 'Recordings from other labs' table on
+    20 s recordings, each cell a bag through the wimu process command line. The same samples in
+    MCAP, on imu/data only, with an orientation beside the raw data or another frame_id give the
+    plain recording's orientations, so the very same RMSE; B's clock 3 s ahead gets its one
+    warning and stays within 0.2 deg of it."""
+    out = tmp_path / 'other_labs.json'
+    p = subprocess.run([sys.executable, str(REPO / 'benchmarks' / 'robust.py'), '--other-labs', '--small',
+                        '--json', str(out)], capture_output=True, text=True, timeout=600, cwd=str(REPO))
+    assert p.returncode == 0, p.stdout + p.stderr
+    res = json.loads(out.read_text())
+    labels = list(res)
+    assert len(labels) == 3 and labels[0].startswith('plain') and labels[2].startswith("B's clock 3 s ahead")
+    (plain,), = res[labels[0]]
+    plain = plain['now']
+    assert plain['exit'] == 0 and plain['warnings'] == [] and plain['info']['finite']
+    assert 0.0 < plain['rmse'] < 3.0  # 2.07 deg on the 10 s scored (the filter still settling)
+    assert plain['info']['outputs'] == plain['samples'] and min(plain['samples']) > 1990  # none lost
+    assert plain['info']['unmatched'] == [0]
+    layouts = [cell['now'] for (cell,) in res[labels[1]]]
+    assert len(layouts) == 4 and all(c['exit'] == 0 and c['rmse'] == plain['rmse'] for c in layouts)
+    (clock,), = res[labels[2]]
+    clock = clock['now']
+    assert len(clock['warnings']) == 1 and 'header.stamp 2.996 s ahead of the receive times' in clock['warnings'][0]
+    assert abs(clock['rmse'] - plain['rmse']) < 0.2
+    assert f"| {labels[0]} | {plain['rmse']:.2f} |" in p.stdout.splitlines()
+    assert 'load average' in p.stdout and '[6/6]' in p.stderr
