@@ -202,3 +202,47 @@ def test_serial_forwarder_source(tmp_path, ros_env, listener):
     got = np.array([[m.linear_acceleration.x, m.linear_acceleration.y, m.linear_acceleration.z]
                     for m in listener.imu['upper_arm']])
     assert np.sqrt(np.mean((got - truth) ** 2)) < 0.35
+
+
+def test_expected_sensors_counts_from_the_link_start_not_from_building_the_node(monkeypatch, ros_env, capfd):
+    """Building the driver takes seconds on a busy machine (imports, the type store): the
+    expected_sensors WARN ('0 heard after 2 s') must not fire when the link has only just
+    started and both sensors are streaming."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+
+    from wimu_ros.bag import cdr_fast
+    from wimu_ros.nodes.driver import DriverNode
+
+    session = simulate.simulate_session('static', duration=30.0, rate_hz=RATE, seed=2)
+    pty = PtySimulator(session, realtime=True).start()
+    real = cdr_fast.SampleOut
+    slow = []
+
+    def slow_sample_out(frame_id):          # node building as slow as under load: 2.5 s
+        if not slow:
+            slow.append(time.sleep(2.5))
+        return real(frame_id)
+    monkeypatch.setattr(cdr_fast, 'SampleOut', slow_sample_out)
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    node = None
+    try:
+        node = DriverNode(context=ctx, parameter_overrides=[
+            Parameter('port', value=pty.port), Parameter('stale_timeout', value=2.0)])
+        ex = SingleThreadedExecutor(context=ctx)
+        ex.add_node(node)
+        linked = time.time()
+        # both sensors heard, and three diagnostics ticks past the 2 s after the link started
+        assert wait_for(lambda: all(h.packets > 0 for h in node.core.health.values())
+                        and time.time() - linked > 3.5, 60, lambda: ex.spin_once(timeout_sec=0.05))
+        assert slow and len(node.core.health) == 2
+    finally:
+        if node is not None:
+            node.close()
+            node.destroy_node()
+        rclpy.shutdown(context=ctx)
+        pty.stop()
+    err = capfd.readouterr().err
+    assert 'expected_sensors' not in err, err

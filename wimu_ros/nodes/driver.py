@@ -190,7 +190,6 @@ class DriverNode(Node):
         for name in names:
             self._sensor_pubs(name)
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', DIAGNOSTICS_QOS)
-        self.started = time.time()
         self.expected_warned = False  # expected_sensors: one WARN at most
         self.create_timer(1.0, self.publish_diagnostics)
         self.raw_writer = RawBagThread(cfg['raw_bag'], self.get_logger()) if cfg['raw_bag'] else None
@@ -201,6 +200,9 @@ class DriverNode(Node):
         self.link = source.make_link(self)
         self.core.extra_counts = getattr(self.link, 'counts', dict)  # truncated SerialForwarder packets, ...
         self.link.start()
+        # expected_sensors counts from here: building the node (imports, the type store) takes
+        # seconds on a busy machine, and no sensor can be heard before its link has started
+        self.started = time.time()
 
     # -------------------------------------------------------------- wiring
     def _log(self, level: str, msg: str) -> None:
