@@ -314,3 +314,49 @@ def test_live_fused_without_gyro_warns_once_naming_the_method_used(tmp_path, ros
     # once per sensor, naming it
     assert sorted(w.split(']: ', 1)[1].split(':', 1)[0].lstrip('/') for w in warns) == ['wimu/forearm', 'wimu/upper_arm'], out
     assert all('[WARN]' in w and 'method used: ecompass' in w for w in warns)
+
+
+def test_a_parameter_set_at_run_time_is_refused_not_silently_ignored(ros_env, tmp_path):
+    """The nodes read their parameters once, at start: `ros2 param set` must say it does not
+    apply (read only), not answer 'successful' and then report a value the node does not use."""
+    import rclpy
+    from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+    from rcl_interfaces.srv import GetParameters, SetParameters
+
+    from conftest import seen_by, stop_process
+
+    log = tmp_path / 'orientation.log'
+    with open(log, 'w') as out:
+        proc = subprocess.Popen([sys.executable, '-m', 'wimu_ros.nodes.orientation', '--ros-args',
+                                 '-p', 'method:=ecompass'], env=ros_env, stdout=out,
+                                stderr=subprocess.STDOUT, start_new_session=True, cwd=REPO)
+    rclpy.init()
+    try:
+        n = rclpy.create_node('param_check')
+        seen_by(n, '/wimu_orientation', 60, alive=lambda: proc.poll() is None)
+
+        def call(client, request):
+            assert client.wait_for_service(timeout_sec=30)
+            for _ in range(5):      # Fast DDS may drop a first reply: ask again
+                future = client.call_async(request)
+                end = time.monotonic() + 5
+                while not future.done() and time.monotonic() < end:
+                    rclpy.spin_once(n, timeout_sec=0.05)
+                if future.done():
+                    return future.result()
+                client.remove_pending_request(future)
+            raise AssertionError('no reply')
+
+        setter = n.create_client(SetParameters, '/wimu_orientation/set_parameters')
+        getter = n.create_client(GetParameters, '/wimu_orientation/get_parameters')
+        value = ParameterValue(type=ParameterType.PARAMETER_STRING, string_value='fused')
+        result = call(setter, SetParameters.Request(parameters=[Parameter(name='method', value=value)]))
+        assert [r.successful for r in result.results] == [False]
+        assert 'read-only' in result.results[0].reason, result.results[0].reason
+        got = call(getter, GetParameters.Request(names=['method']))
+        assert [v.string_value for v in got.values] == ['ecompass']
+        n.destroy_node()
+    finally:
+        rclpy.shutdown()
+        code = stop_process(proc)
+    assert code == 0, log.read_text()

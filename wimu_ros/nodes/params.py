@@ -55,6 +55,7 @@ def declare_all(node, params: Sequence[Param]) -> dict[str, Any]:
     Raises ParameterValueError (message names the parameter) on a bad value,
     including a value of the wrong type given on the command line or in a file.
     Float parameters (and float lists) also take whole numbers (``rate_hz:=100``).
+    They are declared read only: a node takes each value once, at start.
     """
     import array
 
@@ -65,8 +66,11 @@ def declare_all(node, params: Sequence[Param]) -> dict[str, Any]:
         floating = _floating(p.default)
         empty = p.default == []   # ROS has no empty typed list: one value or a list of them
         try:
+            # read only: every value is taken once, at start; `ros2 param set` is refused with
+            # that reason rather than accepted and ignored (and then reported as in use)
             node.declare_parameter(p.name, p.default, ParameterDescriptor(description=p.description,
-                                                                          dynamic_typing=floating or empty))
+                                                                          dynamic_typing=floating or empty,
+                                                                          read_only=True))
         except (InvalidParameterTypeException, ParameterException) as exc:
             raise ParameterValueError(
                 f"parameter '{p.name}' has the wrong type: expected "
