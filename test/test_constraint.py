@@ -591,9 +591,11 @@ def test_a_recording_that_never_moves_is_held_at_most_rest_hold_more():
     assert 'without every joint established' in note and abs(held - (25.0 + cs.REST_HOLD)) < 0.05, note
 
 
-def _pendulum(duration: float = 50.0, rate: float = 100.0) -> tuple:
+def _pendulum(duration: float = 50.0, rate: float = 100.0, traits: bool = False) -> tuple:
     """A pendulum: A (the frame it hangs from) nearly still (1-3 deg of slow sway), B swinging
-    0.9 rad about A's y (horizontal). (t, R_a, R_b, per sensor (gyro, accel, mag))."""
+    0.9 rad about A's y (horizontal). (t, R_a, R_b, per sensor (gyro, accel, mag)). ``traits``:
+    what real sensors have beside, per sensor: accelerometer offsets of 0.2-0.3 m/s^2 and scale
+    errors up to 2 % per axis, a gyro bias of 2 deg/s per axis."""
     t = np.arange(int(duration * rate)) / rate
     sway = np.stack([0.02 * np.sin(2 * np.pi * 0.11 * t), 0.03 * np.sin(2 * np.pi * 0.07 * t + 1),
                      0.05 * np.sin(2 * np.pi * 0.05 * t)], 1)
@@ -603,19 +605,23 @@ def _pendulum(duration: float = 50.0, rate: float = 100.0) -> tuple:
         @ Rotation.from_euler('xz', [0.4, 1.1]).as_matrix()
     rng = np.random.default_rng(7)
     out = []
-    for R in (R_a, R_b):
+    for k, R in enumerate((R_a, R_b)):
         w = Rotation.from_matrix(np.swapaxes(R[:-1], 1, 2) @ R[1:]).as_rotvec() * rate
         gyr = np.vstack([w[:1], w]) + rng.normal(0, 0.005, (len(t), 3))
         acc = np.einsum('nji,j->ni', R, [0.0, 0.0, 9.80665]) + rng.normal(0, 0.05, (len(t), 3))
+        if traits:
+            gyr += np.radians(2.0) * np.array([[1.0, -1.0, 0.7], [-0.8, 1.0, 1.0]][k])
+            acc = acc * (1.0 + np.array([[0.02, -0.015, 0.01], [-0.02, 0.02, 0.015]][k])) \
+                + np.array([[0.3, -0.25, 0.2], [-0.3, 0.3, 0.25]][k])
         mag = np.einsum('nji,j->ni', R, sc.EARTH_FIELD)
         out.append((gyr, acc, mag))
     return t, R_a, R_b, out
 
 
-def _pendulum_stage(mode: str, smooth: bool = False, hold: float = 0.0):
+def _pendulum_stage(mode: str, smooth: bool = False, hold: float = 0.0, traits: bool = False):
     """The pendulum with the axes omitted through ``OfflineConstraints``: (stage, R_a, R_b,
     published quaternions of A and B, the batches)."""
-    t, R_a, R_b, sig = _pendulum()
+    t, R_a, R_b, sig = _pendulum(traits=traits)
     res = {}
     for p, (g, a, m) in zip(('/a', '/b'), sig):
         r = FusedMethod(preset='default').batch(a, m, g, 0.01)
@@ -630,38 +636,52 @@ def _pendulum_stage(mode: str, smooth: bool = False, hold: float = 0.0):
     return stage, R_a, R_b, qa, qb, res
 
 
+@pytest.mark.parametrize('traits', [False, True], ids=['clean', 'traits'])
 @pytest.mark.parametrize('mode', ['magfree', 'combined'])
-def test_a_pendulum_without_axes_takes_one_axis_in_its_still_frame_from_the_childs(mode):
+def test_a_pendulum_without_axes_takes_one_axis_in_its_still_frame_from_the_childs(mode, traits):
     """A pendulum with the axes omitted: its frame A hardly turns (tilt 1.5 deg RMS), so the hinge
-    axis in A is not observable (any axis in A's horizontal plane fits with another heading:
-    excitation 0.06-0.08 < 0.25). B's axis is (B turns about it); A's is taken once from it and
-    the relative heading of the first span (combined: the clean fields' heading difference in the
-    6D frames, then gravity's and the field's parts along the axis; magfree: the refused fit's
-    heading), a warning says so, and it is kept: the relative orientation's error is then
-    constant (the constraint follows the 6D frames' drift), never NaN; in a clean field
-    (combined) A's axis is the true one within 0.5 deg, and the error is small."""
-    stage, R_a, R_b, qa, qb, _ = _pendulum_stage(mode, hold=25.0)
+    fit does not see the axis in A (any axis in A's horizontal plane fits with another heading:
+    excitation 0.06-0.08 < 0.25). B's axis is (B turns about it); A's is taken once from it
+    and what both sensors see alike of the axis: gravity's part (combined: and the clean
+    field's) and its change with A's slight sway, which constant accelerometer offsets do not
+    bend; a warning says so, the diagnostics' ``axes`` say where they came from, and it is
+    kept: the relative orientation's error is then constant (the constraint follows the 6D
+    frames' drift), never NaN. ``traits``: accelerometer offsets 0.3 m/s^2, 2 % scale errors,
+    2 deg/s gyro bias (the old axis from the mean parts and the heading: A's axis 0.6-4.4 deg
+    off with those offsets in combined mode, 9-51 deg magnetometer-free, on the benchmark's
+    stand-ins; 61 deg here). A's axis within 0.5 deg of the truth combined, 2 deg without the
+    field, the error after 10 s as with the axes given."""
+    stage, R_a, R_b, qa, qb, _ = _pendulum_stage(mode, hold=25.0, traits=traits)
     notes = stage.notes()
     assert not [n for n in notes if 'the joint axes not estimated from' in n], notes
     taken = [n for n in notes if cs.STILL_PARENT_NOTE in n]
     assert len(taken) == 1 and taken[0].startswith('warning: constraint /a:/b:hinge: axes estimated: A ') \
         and 'between 0.0 and 20.0 s' in taken[0], notes
+    parts = "the field's and gravity's parts along the axis and their" if mode == 'combined' \
+        else "gravity's part along the axis and its"
+    assert f"{parts} change with the parent's sway (heading standard error " in taken[0], taken
     j = stage.corrector.joints['/b']
     ja = np.array(j.axis_a)
     # B's axis in its own frame (R_b = R_a Ry(theta) Rxz(0.4, 1.1): y seen from B), up to its sign
     jb_true = Rotation.from_euler('xz', [0.4, 1.1]).inv().apply([0.0, 1.0, 0.0])
     assert math.degrees(math.acos(min(1.0, abs(float(np.dot(j.axis_b, jb_true)))))) < 1.0
+    # A's true axis: y (0.48 / 1.57 deg off magnetometer-free, 0.11 / 0.04 combined, clean / traits)
+    assert math.degrees(math.acos(min(1.0, abs(ja[1])))) < (0.5 if mode == 'combined' else 2.0), ja
     e = sc.relative_error_deg(R_a, R_b, qa, qb)[1000:]
     # the error of the relative orientation in A's frame: constant (a heading offset kept)
     E = Rotation.from_quat(qa).inv() * Rotation.from_quat(qb) * (Rotation.from_matrix(
         np.swapaxes(R_a, 1, 2) @ R_b)).inv()
     drift = (E[1000:] * E[1000].inv()).magnitude()
-    assert math.degrees(float(np.sqrt(np.mean(drift ** 2)))) < 2.5, mode  # the causal hinge's own noise
-    assert float(np.std(e)) < 1.0, mode
-    if mode == 'combined':
-        assert "the field's and gravity's parts along the axis" in taken[0], taken
-        assert math.degrees(math.acos(min(1.0, abs(ja[1])))) < 0.5, ja  # A's true axis: y
-        assert float(np.sqrt(np.mean(e ** 2))) < 2.5
+    if not traits:
+        assert math.degrees(float(np.sqrt(np.mean(drift ** 2)))) < 2.5, mode  # the causal hinge's own noise
+        assert float(np.std(e)) < 1.0, mode
+    # (with the traits the 6D tilts converge slowly with 2 deg/s of gyro bias, 6 -> 2.7 deg for A
+    # from 10 to 50 s: the axes given give 4.77 deg here, the old axis 61 deg magnetometer-free)
+    assert float(np.sqrt(np.mean(e ** 2))) < (5.1 if traits else 2.5), (mode, traits)
+    # /diagnostics: where the axes came from
+    axes = {dict(d.values)['axes'] for _, ds in stage.take_diagnostics() for d in ds
+            if d.name == 'wimu constraint /a:/b:hinge'}
+    assert cs.AXES_FROM_STILL_PARENT in axes and axes <= {'pending', cs.AXES_FROM_STILL_PARENT}, axes
 
 
 def test_a_pendulum_whose_axes_are_refused_keeps_the_6d_heading_or_the_clean_field(monkeypatch):

@@ -297,3 +297,67 @@ def test_live_combined_mode_without_any_magnetometer_says_so_as_wimu_process(tmp
     for prefix, w in zip((UA, FA), words):
         st = last[f'wimu input {prefix}']
         assert st.level == 1 and w in st.message.split('; '), (st.level, st.message)
+
+
+def test_live_pendulum_axes_from_the_childs_rotation_equal_offline(tmp_path, ros_env):
+    """A pendulum with real sensors' traits (accelerometer offsets 0.3 m/s^2, 2 % scale errors,
+    2 deg/s gyro bias; 30 s at 100 Hz, test_constraint's) with the hinge axes omitted, played
+    at 2x into the orientation node (magnetometer-free, ``constraint_hold`` as ``wimu process``'
+    default with axes to estimate): the parent hardly turns, so the axes come from the child's
+    rotation and A's sway (``core.joint_axes.hinge_axes_still_parent``): one WARN saying so, the
+    joint's /diagnostics ``axes`` say where they came from (not 'estimated'), as in ``wimu
+    process``' bag; every output sample equals ``wimu process`` to 1e-9 rad, and the child is
+    right in A's frame (the relative orientation against the truth)."""
+    from types import SimpleNamespace
+
+    from wimu_ros.core.constraint import AXES_FROM_STILL_PARENT, STILL_PARENT_NOTE
+    from test_constraint import _pendulum
+
+    t, R_a, R_b, ((ga, fa, ma), (gb, fb, mb)) = _pendulum(duration=30.0, traits=True)
+    src = tmp_path / 'in.bag'
+    write_chain_bag(src, SimpleNamespace(t=t, gyr_a=ga, gyr_b=gb, acc_a=fa, acc_b=fb, mag_a=ma, mag_b=mb),
+                    prefixes=(UA, FA))
+    spec = f'{UA}:{FA}:hinge'
+    offline = tmp_path / 'offline.bag'
+    report = process(src, offline, ProcessOptions(method='fused', fused_preset='default', rate_hz=100.0,
+                                                  max_skew=0.001, constraints=[spec]))
+    taken = [n for n in report.notes if STILL_PARENT_NOTE in n]
+    assert len(taken) == 1 and taken[0].startswith(f'warning: constraint {spec}: axes estimated: A '), report.notes
+    node = start(['wimu_ros.nodes.orientation', '--ros-args', *sum((['-p', a] for a in NODE_PARAMS + [
+        f'constraints:=["{spec}"]', f'constraint_hold:={ESTIMATED_AXES_HOLD}']), [])], ros_env)
+    rec_path = tmp_path / 'live.bag'
+    rec = None
+    n = len(t)
+    try:
+        rec = record_and_play(rec_path, src, ['/wimu/*/imu/data', '/diagnostics'], '2', ros_env)
+        wait_recorded(rec_path, {f'{UA}/imu/data': n - 5, f'{FA}/imu/data': n - 5}, quiet=5.0,
+                      alive=lambda: rec.poll() is None)
+        node.send_signal(signal.SIGINT)  # (it sends what it still held)
+        _, err = node.communicate(timeout=60)
+        assert node.returncode == 0, err[-3000:]
+        wait_recorded(rec_path, {f'{UA}/imu/data': n, f'{FA}/imu/data': n}, quiet=5.0,
+                      alive=lambda: rec.poll() is None)
+        rec.send_signal(signal.SIGINT)
+        rec.communicate(timeout=60)
+    finally:
+        stop_all([node] + ([rec] if rec else []))
+    said = [ln for ln in err.splitlines() if STILL_PARENT_NOTE in ln]
+    assert len(said) == 1 and said[0].startswith('[WARN]') and \
+        "gravity's part along the axis and its change with the parent's sway" in said[0], err[-4000:]
+    for prefix in (UA, FA):
+        sl, ql = orientations(rec_path, prefix)
+        so, qo = orientations(offline, prefix)
+        assert len(so) == n and len(sl) == n and np.array_equal(sl, so)
+        np.testing.assert_allclose(ql, qo, atol=1e-9, rtol=0)
+    _, qa = orientations(offline, UA)
+    _, qb = orientations(offline, FA)
+    e = sc.relative_error_deg(R_a, R_b, qa, qb)
+    # (5.80 here, the axes given 5.46: the 6D tilts still converge with 2 deg/s of gyro bias)
+    assert float(np.sqrt(np.mean(e[1000:] ** 2))) < 6.5
+    name = f'wimu constraint {spec}'
+    for path in (rec_path, offline):
+        with BagReader(path) as bag:
+            st = [s for _, _, _, m in bag.messages(['/diagnostics']) for s in m.status if s.name == name]
+        axes = [{kv.key: kv.value for kv in s.values}['axes'] for s in st]
+        assert axes and axes[-1] == AXES_FROM_STILL_PARENT and set(axes) <= {'pending', AXES_FROM_STILL_PARENT}, \
+            (path.name, sorted(set(axes)))

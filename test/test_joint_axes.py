@@ -138,6 +138,38 @@ def test_a_still_parent_takes_its_hinge_axis_from_the_childs_and_the_relative_he
         assert np.all(np.isfinite(bad.axis_a)) and np.all(np.isfinite(bad.axis_b))
 
 
+def test_a_still_parents_axis_from_its_sway_is_not_bent_by_accelerometer_offsets():
+    """Accelerometer offsets (0.2-0.3 m/s^2 per axis) and 2 % scale errors bend gravity's part
+    along the axis that A's mean reading gives (the field's dip turns 1.8 deg of it into up to
+    4 deg of the axis's heading), not its change as A sways 0-2 deg: magnetometer-free, A's axis
+    comes from that change (here with the heading's choice 29 deg off: 2.4 deg), with the field
+    0.8-1.0 deg (the mean parts alone: 1.3-1.4 deg; exact accelerometers: 0.01-0.06, but those
+    are not what real sensors have: their offsets are weighed as ``ACC_OFFSET``); a parent that does not tilt at all leaves the heading unobserved without the field
+    (the heading's choice kept), and the field's part then fixes it."""
+    rng = np.random.default_rng(11)
+    for tilt in (0.03, 0.0):
+        gyr_b, qa, qb, ja, jb = _swinging(tilt_rad=tilt)
+        (fa, ma), (fb, mb) = _readings(qa), _readings(qb)
+        fa = fa * [1.02, 0.985, 1.01] + [0.3, -0.25, 0.2] + rng.normal(0, 0.05, fa.shape)
+        fb = fb * [0.98, 1.02, 1.015] + [-0.3, 0.3, 0.25] + rng.normal(0, 0.05, fb.shape)
+        ma, mb = ma + rng.normal(0, 0.3e-6, ma.shape), mb + rng.normal(0, 0.3e-6, mb.shape)
+        nan = np.full_like(ma, np.nan)
+        free = jx.hinge_axes_still_parent(gyr_b, qa, qb, 0.5, jb, rate_hz=RATE, acc_a=fa, acc_b=fb,
+                                          mag_a=nan, mag_b=nan)
+        both = jx.hinge_axes_still_parent(gyr_b, qa, qb, 0.1, jb, rate_hz=RATE, acc_a=fa, acc_b=fb,
+                                          mag_a=ma, mag_b=mb)
+        assert free.ok and both.ok
+        assert "the field's and gravity's parts along the axis and their change with the parent's sway" \
+            in both.message, both.message
+        assert deg(both.axis_a, ja) < 1.2, (tilt, deg(both.axis_a, ja))  # (the mean parts alone: 1.3-1.4)
+        if tilt:
+            assert "gravity's part along the axis and its change with the parent's sway" in free.message, free.message
+            assert deg(free.axis_a, ja) < 3.0, deg(free.axis_a, ja)  # (the heading's choice: 29 deg)
+        else:
+            assert 'the relative heading taken as right there' in free.message, free.message
+            assert abs(deg(free.axis_a, ja) - math.degrees(0.5)) < 2.0
+
+
 def test_bad_rows_are_left_out_and_bad_arguments_raise():
     d = twoseg.make('hinge', 20.0, RATE, seed=0, soft_tissue_deg=0.0)
     ga = d.gyr_a.copy()

@@ -498,6 +498,9 @@ that never moves is not held whole)."""
 STILL_PARENT_NOTE = 'the parent hardly turns'
 """How the message of axes taken for a still parent (``core.joint_axes.hinge_axes_still_parent``)
 begins its part: ``wimu process`` makes that note a warning."""
+AXES_FROM_STILL_PARENT = "from the child's rotation (parent still)"
+"""The ``axes`` value of a joint's diagnostics whose axes were taken for a still parent (else
+'given', 'estimated' or 'pending')."""
 
 HINGE_SIGN_AGREEMENT = 0.5
 """An estimated hinge's B axis is flipped only where its world vertical part runs against A's by
@@ -660,6 +663,8 @@ class JointEstimator:
         self.no_gyro = ''
         """prefix of a sensor of this joint whose latest sample had no gyroscope (live)."""
         self.axes_message = ''
+        self.axes_source = 'given' if self.axis_a is not None else 'pending'
+        """where the axes came from (the diagnostics' ``axes``; 'none' for a ball joint)."""
         self.refusals = AxesRefusals()
         """The spans of pairs the joint axes could not be estimated from (summarised)."""
         self._axes_span = (0.0, 0.0)
@@ -734,6 +739,7 @@ class JointEstimator:
         backlog, self._backlog = self._backlog, []
         if out.ok:
             self.axis_a, self.axis_b = out.axis_a, out.axis_b
+            self.axes_source = AXES_FROM_STILL_PARENT if STILL_PARENT_NOTE in out.message else 'estimated'
             self._backfill(backlog)
             self.axes_message = out.message + ('' if done else ' (the chain waited for it)')
             return
@@ -775,11 +781,13 @@ class JointEstimator:
             res = still or res
         if res.ok:
             ja, jb = np.asarray(res.axis_a, float), np.asarray(res.axis_b, float)
-            if self.spec.kind == 'hinge':
+            if self.spec.kind == 'hinge' and not still:
                 # the hinge is one line in space, so both world axes point the same way up or
                 # down (the 6D frames share the vertical): a clear disagreement flips B's; an axis
                 # about horizontal all along (a pendulum) leaves the estimator's own sign (its
-                # gyro test and orientation fit decide it there; the vertical parts are noise)
+                # gyro test and orientation fit decide it there; the vertical parts are noise).
+                # (A still parent's axis is B's seen from A: its sign is B's already, and the
+                # vertical parts differ by the 6D frames' tilt errors, which it does not have)
                 za, zb = rotate_rows(arr[4], ja)[:, 2], rotate_rows(arr[5], jb)[:, 2]
                 if float(za @ zb) < -HINGE_SIGN_AGREEMENT * 0.5 * float(za @ za + zb @ zb):
                     jb = -jb
@@ -796,10 +804,11 @@ class JointEstimator:
         """A hinge refused for too little excitation whose parent hardly turns (a pendulum's
         frame): ``core.joint_axes.hinge_axes_still_parent``, A's axis from B's and the relative
         heading of these rows (combined: the clean fields' heading difference in the two 6D
-        frames, row by row, their circular mean where a row has none, and then the fields' and
-        gravity's parts along the axis, ``hinge_axes_still_parent``; magnetometer-free, or no
-        clean field: the refused fit's heading offset, which A's slight sway observes weakly:
-        pendulum stand-ins 3-10 deg off, against 15-20 for the 6D frames' own relative heading).
+        frames, row by row, their circular mean where a row has none; magnetometer-free, or no
+        clean field: the refused fit's heading offset), and then the parts of gravity (and of the
+        clean fields) along the axis and their change with A's slight sway, which fix the axis
+        where they observe it (``hinge_axes_still_parent``; pendulum stand-ins 0.1-1.7 deg off,
+        against 3-51 deg for the refused fit's heading and 15-20 for the 6D frames' own).
         One consistent choice, kept (a constant heading offset at most; estimating A's axis again
         span by span would change the heading each time). None where it does not apply."""
         from . import joint_axes
@@ -1971,8 +1980,7 @@ def diagnostics(corrector: ChainCorrector) -> list[JointDiagnostic]:
         values = (('confidence', f'{st.confidence:.3f}'), ('min_confidence', f'{j.s.min_confidence:.3f}'),
                   ('heading_offset_deg', f'{math.degrees(delta if math.isfinite(delta) else 0.0):.2f}'),
                   ('source', st.source), ('kind', j.spec.kind), ('estimates', str(len(j.estimates))),
-                  ('axes', 'none' if j.spec.kind == 'ball' else 'given' if j.spec.axis_a is not None
-                           else ('estimated' if j.has_axes else 'pending')),
+                  ('axes', 'none' if j.spec.kind == 'ball' else j.axes_source),
                   ('axes_refused_spans', str(j.refusals.count)))
         out.append(JointDiagnostic(level, f'wimu constraint {j.spec.describe()}', msg, values))
     return out

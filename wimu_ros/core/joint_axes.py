@@ -557,13 +557,16 @@ def hinge_axes_still_parent(gyr_b, quat_a, quat_b, delta=None, axis_b_hint=None,
     why) when A tilts more than ``STILL_PARENT_TILT_DEG`` RMS, or B does not turn about one axis
     (``CHILD_AXIS_SHARE``, ``CHILD_AXIS_MIN_RATE``), or the rows' axes disagree.
 
-    With both sensors' accelerometers and (clean, the same) fields, (n, 3) each (rows with a
-    NaN field left out): a rigid hinge's axis sees the same part of gravity and of the field
-    from both sides (j_a . f_a = j_b . f_b, j_a . m_a = j_b . m_b; B's centripetal and
-    tangential accelerations are perpendicular to the axis), and A's mean readings are two
-    directions, so j_a is one of two unit vectors, no 6D tilt (nor its lag) in it: the one
-    within ``INVARIANT_AGREE_DEG`` of the heading's choice replaces it (clean pendulum stand-ins:
-    0.01-0.3 deg off, against 1.7-3.5 from the heading differences)."""
+    With both sensors' accelerometers (and fields, (n, 3) each; rows with a NaN field leave the
+    field out): a rigid hinge's axis sees the same part of gravity and of the field from both
+    sides, and the parent's slight sway changes both sides' parts alike (``_axis_from_parts``);
+    no 6D tilt (nor its lag) in it. With the fields, that axis replaces the heading's choice
+    where within ``INVARIANT_AGREE_DEG`` of it; without, where its heading's standard error is
+    at most ``SWAY_MAX_SD_DEG`` (the sway alone observes it then). Pendulum stand-ins
+    (benchmarks/constraint.py, 1-3 deg of sway, 2026-12-15): A's axis 0.1-1.1 deg off with or
+    without the fields, accelerometer offsets of 0.3 m/s^2 or none; the means alone (before)
+    0.01-0.3 deg clean but 0.6-4.4 with those offsets, the 6D heading differences 1.7-3.5, the
+    refused fit's heading 3-51 deg."""
     rate = _rate(rate_hz)
     gb = _rows(gyr_b, 'gyr_b', None)
     n = len(gb)
@@ -603,37 +606,103 @@ def hinge_axes_still_parent(gyr_b, quat_a, quat_b, delta=None, axis_b_hint=None,
                      f'(mean length {agree:.2f} < 0.9)', span)
     ja = m / agree
     how = 'the relative heading taken as right there'
-    inv = None if mag_a is None else _axis_from_invariants(jb, ja, *(
-        _rows(x, nm, n)[idx] for x, nm in ((acc_a, 'acc_a'), (acc_b, 'acc_b'), (mag_a, 'mag_a'), (mag_b, 'mag_b'))))
-    if inv is not None and math.degrees(math.acos(min(1.0, float(inv @ ja)))) <= INVARIANT_AGREE_DEG:
-        ja, how = inv, "the field's and gravity's parts along the axis"
+    if acc_a is not None and acc_b is not None:
+        mags = [None if x is None else _rows(x, nm, n)[idx] for x, nm in ((mag_a, 'mag_a'), (mag_b, 'mag_b'))]
+        got = _axis_from_parts(jb, ja, _rows(acc_a, 'acc_a', n)[idx], _rows(acc_b, 'acc_b', n)[idx], *mags,
+                               rate, _unit(np.mean(up, axis=0)))
+        if got is not None:
+            axis, sd, field = got
+            near = math.degrees(math.acos(min(1.0, float(axis @ ja)))) <= INVARIANT_AGREE_DEG
+            if (field and near) or (not field and sd <= SWAY_MAX_SD_DEG):
+                ja = axis
+                how = ("the field's and gravity's parts along the axis and their" if field
+                       else "gravity's part along the axis and its") \
+                    + f" change with the parent's sway (heading standard error {sd:.2g} deg)"
     note = f'the parent hardly turns {_where(span)} (tilt {tilt_rms:.1f} deg RMS): axis_a from axis_b and {how}'
     return AxisEstimate(ja, jb, 0.0, 0.0, True, note, float(span[0]), float(span[1]), 'hinge')
 
 
 INVARIANT_AGREE_DEG = 10.0
 """deg: the axis from the field's and gravity's parts along it is taken where it is this close to
-the one from the relative heading (which picks one of its two solutions)."""
+the one from the relative heading (which picks it where the parts leave two solutions)."""
+ACC_OFFSET = 0.3
+"""m/s^2: the accelerometers' offsets assumed where gravity's part along a still parent's axis is
+weighed (a consumer IMU's, uncalibrated: 0.1-0.3): what the mean readings can tell of it."""
+FIELD_ERROR = 0.5e-6
+"""tesla: the magnetometers' calibration error assumed for the field's part along the axis."""
+SWAY_BLOCK = 0.5
+"""s: the readings' means over blocks this long carry the parent's sway (``_axis_from_parts``)."""
+SWAY_MAX_SD_DEG = 10.0
+"""deg: without a clean field, A's axis from gravity's part and the parent's sway is taken where the
+standard error of its heading in A's frame is at most this (a parent that does not sway at all
+leaves it unobserved; the refused fit's heading, the alternative, was 3-51 deg off on pendulum
+stand-ins whose sway gave 1-4 deg)."""
 
 
-def _axis_from_invariants(jb, ja_hint, fa, fb, ma, mb) -> Optional[np.ndarray]:
-    """A's hinge axis j with j . mean f_a = mean(j_b . f_b) and j . mean m_a = mean(j_b . m_b) (rows
-    with every reading finite): of the two unit solutions the one nearer ``ja_hint``; None with
-    fewer than ``MIN_SAMPLES`` rows or A's gravity and field within 10 deg of parallel."""
-    ok = np.all(np.isfinite(np.hstack([fa, fb, ma, mb])), axis=1)
+def _axis_from_parts(jb, ja_hint, fa, fb, ma, mb, rate: float, up) -> Optional[tuple[np.ndarray, float, bool]]:
+    """A still parent's hinge axis j from what the two sensors see alike of it: a rigid hinge's
+    axis has the same part of gravity and of the field from both sides (j . f_a = j_b . f_b,
+    j . m_a = j_b . m_b; B's centripetal and tangential accelerations are perpendicular to it).
+    The means of these give two equations (gravity's bent by the accelerometers' offsets,
+    ``ACC_OFFSET``: 0.3 m/s^2 is 1.8 deg of tilt, which the field's dip turns into up to 2 x that
+    of heading); their changes over time (block means of ``SWAY_BLOCK`` s less their mean: the
+    parent's slight sway, which turns A's readings and B's axis alike) are not bent by constant
+    offsets and see the axis from the directions A sways about. Weighted least squares on the
+    unit sphere, each group's weight from its own residual; ``ma``/``mb`` None or not finite:
+    gravity alone. (j, standard error of j's heading about A's vertical ``up`` (deg), whether
+    the field was used), or None where the rows are too few or it does not converge."""
+    ok = np.all(np.isfinite(np.hstack([fa, fb])), axis=1)
+    field = ma is not None and mb is not None
+    if field:
+        okm = ok & np.all(np.isfinite(np.hstack([ma, mb])), axis=1)
+        field = int(okm.sum()) >= MIN_SAMPLES
+        ok = okm if field else ok
     if int(ok.sum()) < MIN_SAMPLES:
         return None
-    G = np.vstack([np.mean(fa[ok], axis=0), np.mean(ma[ok], axis=0)])
-    c = np.array([float(np.mean(fb[ok] @ jb)), float(np.mean(mb[ok] @ jb))])
-    normal = np.cross(G[0], G[1])
-    size = float(np.linalg.norm(normal))
-    if not math.isfinite(size) or size < math.sin(math.radians(10.0)) * float(np.prod(np.linalg.norm(G, axis=1))):
+    w = max(1, int(round(SWAY_BLOCK * rate)))
+    m = int(ok.sum()) // w
+
+    def blocks(x: np.ndarray) -> np.ndarray:
+        x = x[ok]
+        return x[:m * w].reshape(m, w, -1).mean(axis=1) if m >= 3 else x[:0]
+
+    groups = []  # (rows, right-hand sides, sigma, fixed sigma)
+    pairs = [(fa, fb, ACC_OFFSET, 0.02)] + ([(ma, mb, FIELD_ERROR, 0.05e-6)] if field else [])
+    for xa, xb, mean_sd, sway_sd in pairs:
+        groups.append((np.mean(xa[ok], axis=0)[None], np.array([float(np.mean(xb[ok] @ jb))]), mean_sd, True))
+        Xa, cb = blocks(xa), blocks(xb) @ jb
+        if len(Xa):
+            groups.append((Xa - Xa.mean(axis=0), cb - cb.mean(), sway_sd, False))
+    hint = _unit(np.asarray(ja_hint, float))
+    A0 = np.vstack([g[0] / g[2] for g in groups])
+    y0 = np.concatenate([g[1] / g[2] for g in groups])
+    free = np.linalg.lstsq(A0, y0, rcond=None)[0]
+    starts = [hint] + ([_unit(free)] if np.all(np.isfinite(free)) and np.linalg.norm(free) > 0.1 else [])
+    best = None
+    for _ in range(2):  # the sway groups' weights from their own residuals, once
+        A = np.vstack([g[0] / g[2] for g in groups])
+        y = np.concatenate([g[1] / g[2] for g in groups])
+        for j0 in starts:
+            B = _basis(j0)
+            fit = least_squares(lambda p, B=B: A @ _unit(B[:, 0] + B[:, 1] * p[0] + B[:, 2] * p[1]) - y, [0.0, 0.0])
+            if fit.success and (best is None or fit.cost < best[1]):
+                best = (_unit(B[:, 0] + B[:, 1] * fit.x[0] + B[:, 2] * fit.x[1]), fit.cost)
+        if best is None:
+            return None
+        j = best[0]
+        starts, best = [j], None
+        groups = [g if g[3] else (g[0], g[1], max(g[2], float(np.sqrt(np.mean((g[0] @ j - g[1]) ** 2)))), True)
+                  for g in groups]
+    A = np.vstack([g[0] / g[2] for g in groups])
+    T = _basis(j)[:, 1:]
+    cov = np.linalg.pinv((A @ T).T @ (A @ T))
+    h = np.cross(up, j)
+    size = float(np.linalg.norm(h))
+    if size < 0.1:  # an axis about vertical: no heading of it to speak of
         return None
-    x0 = np.linalg.lstsq(G, c, rcond=None)[0]  # the solution in the plane of A's gravity and field
-    gamma = math.sqrt(max(0.0, 1.0 - float(x0 @ x0)))
-    sols = [x0 + gamma * normal / size, x0 - gamma * normal / size]
-    best = _unit(max(sols, key=lambda v: float(v @ ja_hint) / max(float(np.linalg.norm(v)), 1e-12)))
-    return best if np.all(np.isfinite(best)) else None
+    hc = T.T @ (h / size)
+    sd = math.degrees(math.sqrt(max(0.0, float(hc @ cov @ hc))) / size)
+    return (j, sd, field) if np.all(np.isfinite(j)) and math.isfinite(sd) else None
 
 
 def _numeric_jacobian(f, m: int, h: float = 1e-6) -> np.ndarray:
