@@ -153,3 +153,37 @@ def test_output_under_a_missing_folder_is_refused(tmp_path):
         assert res.returncode == 1, (cmd, res.stderr)
         assert f'folder {tmp_path / "typo"} does not exist' in res.stderr, (cmd, res.stderr)
     assert not (tmp_path / 'typo').exists()
+
+
+def test_a_damaged_sqlite3_index_is_named_and_rebuilt_by_reindex(processed, tmp_path):
+    """Bytes overwritten in the timestamp index of a .db3 (the rows intact): every read by
+    timestamp fails 'database disk image is malformed'. The tools say how to mend it in one
+    line, `wimu reindex --force` rebuilds the index from the table, and then every message is
+    read again (the same output as the undamaged bag's)."""
+    import shutil
+
+    bag = tmp_path / 'bag'
+    shutil.copytree(processed / 'sim_sqlite3', bag)
+    db = next(bag.glob('*.db3'))
+    with sqlite3.connect(db) as conn:
+        page = conn.execute('PRAGMA page_size').fetchone()[0]
+        root = conn.execute("SELECT rootpage FROM sqlite_master WHERE name = 'timestamp_idx'").fetchone()[0]
+    with open(db, 'r+b') as f:          # the index's root page: garbage after its header byte
+        f.seek((root - 1) * page + 8)
+        f.write(bytes(random.Random(3).randrange(256) for _ in range(page - 8)))
+    res = wimu('process', str(bag), str(tmp_path / 'out'))
+    assert res.returncode == 1 and 'Traceback' not in res.stderr
+    assert res.stderr.strip().splitlines()[-1] == (
+        f'wimu process: {bag}: cannot open bag: Cannot open database {db}: database disk image is '
+        'malformed; `wimu reindex --force` rebuilds a damaged sqlite3 index'), res.stderr
+    res = wimu('reindex', '--force', str(bag))
+    assert res.returncode == 0, res.stderr
+    warning = [ln for ln in res.stderr.splitlines() if 'warning' in ln]
+    assert len(warning) == 1 and warning[0].startswith(
+        f'wimu reindex: warning: {db.name}: damaged index rebuilt from the messages table (quick_check said: '), res.stderr
+    with BagReader(bag) as fixed, BagReader(processed / 'sim_sqlite3') as good:
+        assert fixed.topics == good.topics
+        assert [(t, ts, bytes(d)) for t, _, ts, d in fixed.raw_messages()] == \
+            [(t, ts, bytes(d)) for t, _, ts, d in good.raw_messages()]
+    res = wimu('process', str(bag), str(tmp_path / 'out'))
+    assert res.returncode == 0, res.stderr

@@ -206,7 +206,9 @@ class BagReader:
             elif self.is_ros1:
                 raise ValueError(f'{self.path}: not a bag ({_short(exc)})') from None
             else:
-                raise ValueError(f'{self.path}: cannot open bag: {_short(exc)}') from None
+                hint = ('; `wimu reindex --force` rebuilds a damaged sqlite3 index'
+                        if 'malformed' in str(exc) else '')
+                raise ValueError(f'{self.path}: cannot open bag: {_short(exc)}{hint}') from None
         self._converters: dict[str, Callable[[bytes], bytes | memoryview]] = {}
         self.topics: dict[str, TopicInfo] = {}
         for conn in self._reader.connections:

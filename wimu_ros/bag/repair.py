@@ -7,8 +7,9 @@ message on disk; ``reindex`` rebuilds the metadata from what is there, as
 ``ros2 bag reindex`` does:
 
 * sqlite3: the database is opened read-write (sqlite rolls back a transaction
-  the dead writer left half done) and metadata.yaml is written from its
-  topics and messages tables;
+  the dead writer left half done), damaged indexes are rebuilt (the rows copied into a
+  new file, its indexes built from them) and metadata.yaml is written from its topics and messages
+  tables;
 * MCAP: the file is walked record by record (``McapScan``); every complete
   chunk is kept, a damaged region is skipped up to the next chunk that parses,
   and the messages are written to a new, complete MCAP file that replaces the
@@ -405,6 +406,10 @@ def _sqlite_index(files: list[Path]) -> tuple[list[dict], list[dict], list[str]]
             try:
                 conn.execute('BEGIN IMMEDIATE')  # takes the lock: recovery runs now
                 conn.rollback()
+                fixed = _rebuild_damaged_indexes(conn, f)
+                if fixed:
+                    damage.append(f'{f.name}: {fixed}')
+                    conn = sqlite3.connect(f'file:{f}', uri=True)
                 rows = conn.execute('SELECT id, name, type, serialization_format, '
                                     'offered_qos_profiles, type_description_hash FROM topics').fetchall()
                 stats = dict((r[0], r[1:]) for r in conn.execute(
@@ -429,6 +434,57 @@ def _sqlite_index(files: list[Path]) -> tuple[list[dict], list[dict], list[str]]
             damage.append(f'{f.name}: messages of unknown topic ids {sorted(orphans)} left out')
         infos.append({'path': f.name, 'start': lo or 0, 'end': hi or 0, 'count': n})
     return list(topics.values()), infos, damage
+
+
+def _first_problem(lines: list[str]) -> str:
+    """The first thing PRAGMA quick_check found, on one line."""
+    text = [ln.strip() for row in lines for ln in row.splitlines()
+            if ln.strip() and not ln.startswith('*** in database')]
+    return (text or ['?'])[0] + (f' (and {len(text) - 1} more)' if len(text) > 1 else '')
+
+
+def _rebuild_damaged_indexes(conn: sqlite3.Connection, db: Path) -> str | None:
+    """A database whose indexes are damaged (its rows intact: rosbags' reads by timestamp fail
+    with 'database disk image is malformed'): its tables are copied row by row, in rowid order
+    (the tables' own b-trees), into a new file, whose indexes are then built from them
+    (REINDEX, DROP INDEX and VACUUM all walk the damaged index pages and fail), and the copy
+    takes the file's place once it passes the check. What was found and done, or None when
+    the check passes. ``conn`` is closed when the file was replaced."""
+    problems = [r[0] for r in conn.execute('PRAGMA quick_check')]
+    if problems == ['ok']:
+        return None
+    problems = [_first_problem(problems)]
+    copy = db.with_name(db.name + '.rebuilt')
+    copy.unlink(missing_ok=True)
+    schema = conn.execute("SELECT type, name, sql FROM sqlite_master WHERE sql IS NOT NULL "
+                          "AND name NOT LIKE 'sqlite_%'").fetchall()
+    try:
+        new = sqlite3.connect(copy)
+        try:
+            for kind, name, sql in schema:
+                if kind != 'table':
+                    continue
+                new.execute(sql)
+                rows = conn.execute(f'SELECT * FROM "{name}"')
+                marks = ', '.join('?' * len(rows.description))
+                while batch := rows.fetchmany(1000):
+                    new.executemany(f'INSERT INTO "{name}" VALUES ({marks})', batch)
+            for kind, _, sql in schema:
+                if kind != 'table':
+                    new.execute(sql)
+            new.commit()
+            after = [r[0] for r in new.execute('PRAGMA quick_check')]
+        finally:
+            new.close()
+    except sqlite3.DatabaseError as exc:
+        copy.unlink(missing_ok=True)
+        return f'damaged ({problems[0]}); its rows could not be copied out ({exc})'
+    if after != ['ok']:
+        copy.unlink(missing_ok=True)
+        return f'damaged ({problems[0]}); a copy of its rows is damaged too ({_first_problem(after)})'
+    conn.close()
+    os.replace(copy, db)
+    return f'damaged index rebuilt from the messages table (quick_check said: {problems[0]})'
 
 
 def _mcap_rewrite(path: Path, files: list[Path]) -> tuple[list[dict], list[dict], list[str]]:
