@@ -400,7 +400,8 @@ def score_qmt(rec: Recording) -> list[float]:
         t = rec.true_t[k]
         g, a, _ = rec.signals[k]
         dts = np.diff(np.concatenate([[t[0] - 1.0 / rec.rates[k]], t]))
-        q = FusedMethod(preset='default').batch(a, None, g, dts)['quat6d']
+        # (the oracle as published: VQF given every accelerometer sample, clipped or not)
+        q = FusedMethod(preset='default', detect_clipping=False).batch(a, None, g, dts)['quat6d']
         q6.append(Slerp(t, Rotation.from_quat(q))(tg).as_quat())
         gy.append(np.stack([np.interp(tg, t, g[:, i]) for i in range(3)], axis=1))
         p = np.clip(np.searchsorted(t, tg), 1, len(t) - 1)

@@ -139,3 +139,22 @@ def test_benchmark_script_end_to_end_with_a_bad_file(broad_dir, tmp_path):
     mean_total = np.mean([doc['trials'][s.stem]['vqf']['total'] for s in sources])
     assert doc['groups']['all_trials']['vqf']['total'] == pytest.approx(mean_total)
     assert doc['group_members']['all_trials'] == [s.stem for s in sources]
+
+
+def test_no_real_trial_is_taken_for_clipped(broad_dir):
+    """Issue 17: BROAD's real fast motion (fast translation up to 9.9 g, tapping up to 15.8 g)
+    has no flat top at a range: on every trial nothing is kept from the fused filter's tilt and
+    its output is bit for bit that of VQF given every sample; the fast translation trial's
+    figure stays 0.75 deg."""
+    from wimu_ros.core.orientation import FusedMethod
+    for path in sorted(broad_dir.glob('*.hdf5')):
+        trial = broad.load_trial(path)
+        args = (trial.accel, trial.mag, trial.gyro, 1.0 / trial.rate)
+        on = FusedMethod(preset='default')
+        out = on.batch(*args)
+        ref = FusedMethod(preset='default', detect_clipping=False).batch(*args)
+        assert not out['accel_skipped'].any() and on.saturation.clipped == 0, path.stem
+        assert np.array_equal(out['quat'], ref['quat']) and np.array_equal(out['quat6d'], ref['quat6d']), path.stem
+        if path.stem == '16_undisturbed_fast_translation_B':
+            res = broad.evaluate_trial(trial, ['fused'], history_size=71, inclination_deg=41.0)
+            assert f"{res['fused']['total']:.2f}" == '0.75'

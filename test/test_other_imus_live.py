@@ -32,6 +32,10 @@ differed by 9 ms once beside a CPU hog at load 11; at 100 Hz, with 4 ms pairs, t
 B with A's next sample live and not offline)."""
 SKEW = 0.015
 """s: the joint merge's max_skew, B's sample is paired with A's of the same instant."""
+CLIP = 4.0 * 9.80665
+"""m/s^2: A's accelerometer range in the live test's shocks (x at it: clipped)."""
+CLIP_SHOCKS = (120, 220, 340, 440)
+"""A's samples where a shock starts (three at the range, then its tail)."""
 
 
 # ---- the rules, one sample at a time and in bulk -------------------------------------------
@@ -292,15 +296,21 @@ def test_other_lab_imus_live_equal_wimu_process(tmp_path, ros_env):
     (1e-9 rad, in order; B's stamps moved onto the receive clock by the node's and by the
     offline shift, microseconds to milliseconds apart: two processes' receive times; the joint
     merge pairs within SKEW), nothing NaN, and /diagnostics saying each sensor's input state
-    with its counts."""
+    with its counts. A's accelerometer clips at +4 g on x in four shocks (core.saturation):
+    the same samples kept out of the tilt live and offline (the orientations equal), one WARN
+    live and a /diagnostics WARN with the counts, one `wimu process` warning with the spans."""
     ch = sc.make_chain('hinge', duration=20.0, rate_hz=RATE, seed=4, axis_a=(0.2, 0.9, 0.3), axis_b=(-0.4, 0.8, 0.1))
     n = len(ch.t)
     gyr_a, acc_b, mag_a = ch.gyr_a.copy(), ch.acc_b.copy(), ch.mag_a.copy()
     gyr_a[[100, 101, 330]] = [[np.nan, 0.0, 0.0], [0.0, np.inf, 0.0], [0.0, 0.0, np.nan]]
     acc_b[[150, 420]] = [[np.nan, np.nan, np.nan], [0.0, -np.inf, 9.8]]
     mag_a[[200, 201, 202]] = np.nan
+    acc_a = ch.acc_a.copy()
+    for k in CLIP_SHOCKS:  # three samples at the range, then the shock's tail
+        acc_a[k:k + 3, 0] = CLIP
+        acc_a[k + 3, 0] = 20.0
     data = tmp_path / 'chain.npz'
-    np.savez(data, t=ch.t, gyr_a=gyr_a, gyr_b=ch.gyr_b, acc_a=ch.acc_a, acc_b=acc_b, mag_a=mag_a,
+    np.savez(data, t=ch.t, gyr_a=gyr_a, gyr_b=ch.gyr_b, acc_a=acc_a, acc_b=acc_b, mag_a=mag_a,
              mag_b=ch.mag_b * 1e6)
     script = tmp_path / 'other_lab_driver.py'
     script.write_text(PUBLISHER)
@@ -348,6 +358,19 @@ def test_other_lab_imus_live_equal_wimu_process(tmp_path, ros_env):
     assert ' in 3 samples' in off_nf[(f'{PA}/imu/data_raw', 'angular_velocity')]
     assert ' in 2 samples' in off_nf[(f'{PB}/imu/data_raw', 'linear_acceleration')]
     assert len(live_warn) == len(set(live_warn)), live_warn    # each once
+    # the clips: A's only; live once at the first, offline with the counts and the four shocks
+    clip_live = [w for w in live_warn if 'accelerometer saturated' in w]
+    assert clip_live == [f'{PA}/imu/data_raw: the accelerometer saturated (an axis at its range, x +39.23 m/s^2 '
+                         '(up to 4.00 g)): such samples and the rest of their shocks are not used for the tilt (the '
+                         'gyroscope alone turns the orientation there); counts on /diagnostics (wimu accelerometer '
+                         f'{PA}/imu/data_raw)'], o_err
+    clip_off = [w for w in off_warn if 'accelerometer saturated' in w]
+    t = ch.t - ch.t[0]
+    spans = ', '.join(f'{t[k + (2 if i == 0 else 0)]:.2f}-{t[k + 3]:.2f} s' for i, k in enumerate(CLIP_SHOCKS))
+    assert clip_off == [f'{PA}/imu/data_raw: the accelerometer saturated: 10 samples with an axis at its range '
+                        f'(x +39.23 m/s^2 (up to 4.00 g)) in 4 shocks ({spans} after the first sample); those and 4 '
+                        'more in the same shocks were not used for the tilt (the gyroscope alone turned the '
+                        'orientation there)'], r.stderr
     # orientations: the same samples in the same order, the same numbers, none NaN
     raw_b = _raw_stamps(rec_path, f'{PB}/imu/data_raw')
     assert len(raw_b) == n and raw_b[0] == round(BOOT * 1e9)
@@ -373,8 +396,11 @@ def test_other_lab_imus_live_equal_wimu_process(tmp_path, ros_env):
         st = {}
         for _, _, _, m in bag.messages(['/diagnostics']):
             for s in m.status:
-                if s.name.startswith('wimu input '):
+                if s.name.startswith(('wimu input ', 'wimu accelerometer ')):
                     st[s.name] = (s.level, s.message, {kv.key: kv.value for kv in s.values})
+    clip = st.pop(f'wimu accelerometer {PA}/imu/data_raw')
+    assert clip[0] == 1 and clip[1] == clip_off[0] and not any(k.startswith('wimu accelerometer') for k in st)
+    assert clip[2] == {'accel_clipped': '10', 'accel_skipped': '14', 'shocks': '4'}
     a, b = st[f'wimu input {PA}'], st[f'wimu input {PB}']
     assert a[0] == b[0] == 1
     assert a[2]['clock'] == 'receive clock' and a[2]['stamp_shift_s'] == '0.000000'

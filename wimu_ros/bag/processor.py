@@ -56,6 +56,7 @@ from wimu_ros.core import constraint as core_constraint
 from wimu_ros.core import frames
 from wimu_ros.core import mounting as core_mounting
 from wimu_ros.core import orientation as core_orientation
+from wimu_ros.core import saturation as core_saturation
 from wimu_ros.core import units
 from wimu_ros.core.driver_core import DriverCore
 from wimu_ros.core.joint_merge import JointMerge
@@ -229,6 +230,8 @@ class SensorTrack:
         self.fallbacks = 0
         self.check = units.SampleCheck(self.source, rd.prefix_topic(self.prefix, rd.MAG))
         """Units and non-finite numbers (core.units), the orientation node's rule."""
+        self.clips = core_saturation.SaturationLog(self.source)
+        """The accelerometer's clipped shocks by time (fused: the samples not used for the tilt)."""
 
     def frame(self, frame_id: str) -> int:
         ix = self._frame_ix.get(frame_id)
@@ -362,6 +365,8 @@ class SensorTrack:
         if 'fallback' in out:
             self.fallbacks += int(np.count_nonzero(out['fallback']))
         out['stamp'] = stamp + imu['shift']  # on the receive clock where the sensor's own is off (core.clocks)
+        if 'accel_skipped' in out:
+            self.clips.add(out['stamp'] * 1e-9, out['accel_skipped'])
         out['log_time'] = imu['log_time']
         out['imu'] = imu
         self.count += len(stamp)
@@ -757,6 +762,9 @@ def _process(inp: str | Path, out: Path, tmp: Path, opts: ProcessOptions | None,
         report.warnings += [n for t in tracks.values() for n in t.check.notes + t.check.dropped_notes()]
         report.warnings += clocks.notes + clocks.drift_notes()
         for t in tracks.values():
+            clipped = t.clips.note(t.method.saturation) if hasattr(t.method, 'saturation') else None
+            if clipped:
+                report.warnings.append(clipped)
             limit = getattr(t.method, 'bias_at_limit', lambda: None)()
             if limit is not None:
                 report.warnings.append(

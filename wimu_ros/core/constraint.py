@@ -1534,7 +1534,10 @@ def offline_orientation(c: dict, vqf_params: dict, gyro_sampling: str = 'interva
         g = 0.5 * (np.concatenate([g[:1], g[:-1]]) + g)
     g = np.ascontiguousarray(g * (dts / ts)[:, None])
     acc = np.asarray(c['accel'], float)[use]
-    acc = np.ascontiguousarray(np.where(np.all(np.isfinite(acc), axis=1)[:, None], acc, 0.0))
+    ok = np.all(np.isfinite(acc), axis=1)
+    if c.get('accel_skipped') is not None:  # clipped (core.saturation): not for the tilt, as causal
+        ok &= ~np.asarray(c['accel_skipped'], bool)[use]
+    acc = np.ascontiguousarray(np.where(ok[:, None], acc, 0.0))
     mag = None
     if use_mag and c.get('mag') is not None:
         m = np.asarray(c['mag'], float)[use]
@@ -1843,7 +1846,8 @@ class OfflineConstraints:
         for p, batches in self._kept.items():
             if not batches:
                 continue
-            keys = [k for k in ('stamp', 'quat6d', 'quat', 'mag_delta', 'fallback', 'gyro', 'accel', 'mag', 'dt')
+            keys = [k for k in ('stamp', 'quat6d', 'quat', 'mag_delta', 'fallback', 'gyro', 'accel', 'mag', 'dt',
+                                'accel_skipped')
                     if all(b.get(k) is not None for b in batches)]
             cat[p] = {k: np.concatenate([np.asarray(b[k]) for b in batches]) for k in keys}
             cat[p]['src'] = [(b, k) for b in batches for k in range(len(b['stamp']))]

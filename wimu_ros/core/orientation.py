@@ -37,6 +37,7 @@ from . import frames
 from .limits import MAGNETIC_INCLINATION_DEG
 from .pairing import GAP_PERIODS, MAX_GAP
 from .registry import Registry
+from .saturation import SaturationDetector
 
 ArrayLike = Union[np.ndarray, list, tuple]
 
@@ -73,6 +74,8 @@ class OrientationResult:
     """``fused`` only: VQF's 6D (magnetometer-free) quaternion, (x, y, z, w)."""
     mag_delta: float = 0.0
     """``fused`` only: VQF's heading offset of the 9D frame from the 6D one (rad)."""
+    accel_skipped: bool = False
+    """``fused`` only: the accelerometer was clipped (core.saturation) and not used for the tilt."""
 
 
 Vec3 = tuple[float, float, float]
@@ -593,10 +596,18 @@ class FusedMethod:
     ``ecompass`` estimate with ``fallback`` True, and VQF is not updated.
     ``valid``: this sample's accel and mag were present and finite (VQF output)
     or the ecompass ``valid`` (fallback).
+
+    Accelerometer saturation (core.saturation.SaturationDetector, causal, its state kept across
+    batches): a sample with an axis at the sensor's range (``accel_limits`` (lo, hi) m/s^2 per
+    axis when known, else found as a flat top) and the rest of its shock are given to VQF as
+    (0, 0, 0), so the tilt is not pulled towards the clipped vector; the gyroscope still turns
+    it. ``accel_skipped`` says which; ``saturation`` holds the counts. Nothing clipped: nothing
+    changes. ``detect_clipping`` False: every sample goes to VQF (a reference, benchmarks).
     """
 
     def __init__(self, history_size: int = 5, sample_time: Optional[float] = None,
-                 preset: str = REP145_FUSED_PRESET, **params) -> None:
+                 preset: str = REP145_FUSED_PRESET, accel_limits: Optional[tuple] = None,
+                 detect_clipping: bool = True, **params) -> None:
         if sample_time is not None and not sample_time > 0:
             raise ValueError(f'sample_time must be > 0, got {sample_time}')
         settings = fused_params(preset, **params)
@@ -615,9 +626,12 @@ class FusedMethod:
         """rad: the 6D output is VQF's turned by this about the vertical (set after a dropout)."""
         self._heading_from: Optional[np.ndarray] = None
         """(w, x, y, z): the 6D output before a dropout, whose heading the next one continues."""
+        self.saturation = SaturationDetector(accel_limits) if detect_clipping else SaturationDetector(min_g=math.inf)
+        """The accelerometer's clips (core.saturation): the ranges it found and its counts."""
 
     def reset(self) -> None:
-        """Restart the filter and the fallback history."""
+        """Restart the filter and the fallback history (the accelerometer ranges found are kept)."""
+        self.saturation.in_shock = False
         self._ecompass.reset()
         self._vqf = None
         self._ts = None
@@ -700,12 +714,14 @@ class FusedMethod:
         a, m, g = _vec3(accel, 'accel'), _vec3(mag, 'mag'), _vec3(gyro, 'gyro')
         dt = float(dt)
         a_ok, m_ok = _usable(a), _usable(m)
+        skip = self.saturation.step(a if a_ok else None)
         ec = self._ecompass
         a_mean, a_cnt = ec._acc.push(a if a_ok else None)
         m_mean, m_cnt = ec._mag.push(m if m_ok else None)
         if not (_usable(g, MAX_GYRO) and math.isfinite(dt) and (dt > 0 or (dt == 0 and self._vqf is not None))):
             res = ec._solve1(a_mean, a_cnt > 0, m_mean, m_cnt > 0)
             res.fallback = True
+            res.accel_skipped = skip
             return res
         started = self._vqf is not None
         f = self._filter(dt)
@@ -718,7 +734,7 @@ class FusedMethod:
             g = (0.5 * (prev[0] + g[0]), 0.5 * (prev[1] + g[1]), 0.5 * (prev[2] + g[2]))
         scale = dt / self._ts
         f.update(np.array([g[0] * scale, g[1] * scale, g[2] * scale]),
-                 np.array(a if a_ok else (0.0, 0.0, 0.0)), np.array(m if m_ok else (0.0, 0.0, 0.0)))
+                 np.array(a if a_ok and not skip else (0.0, 0.0, 0.0)), np.array(m if m_ok else (0.0, 0.0, 0.0)))
         w, x, y, z = f.getQuat9D().tolist()
         q6, delta = f.getQuat6D(), f.getDelta()
         if self._yaw6 or self._heading_from is not None:
@@ -727,14 +743,15 @@ class FusedMethod:
         w6, x6, y6, z6 = q6.tolist()
         pitch, yaw, roll = _angles1(quat_to_matrix9(x, y, z, w))
         return OrientationResult(np.array([x, y, z, w]), pitch, yaw, roll, a_ok and m_ok,
-                                 quat6d=np.array([x6, y6, z6, w6]), mag_delta=float(delta))
+                                 quat6d=np.array([x6, y6, z6, w6]), mag_delta=float(delta), accel_skipped=skip)
 
     def batch(self, accel: ArrayLike, mag: Optional[ArrayLike], gyro: Optional[ArrayLike],
               dt: Union[float, ArrayLike]) -> dict:
         """n samples at once (VQF.updateBatch on the gyro rows): the same numbers
         as n calls of ``update``. Adds ``fallback`` (n,), ``quat6d`` (n, 4) and ``mag_delta`` (n,)
         (VQF's 6D quaternion and 9D heading offset; the ecompass quaternion and 0 where it
-        fell back) to the usual arrays."""
+        fell back) and ``accel_skipped`` (n,) (the accelerometer clipped, not used) to the
+        usual arrays."""
         acc = _rows3(accel, 'accel', None)
         n = acc.shape[0]
         mg = _rows3(mag, 'mag', n)
@@ -742,6 +759,7 @@ class FusedMethod:
         dts = _dt_rows(dt, n)
         acc_ok = _finite_rows(acc, n)
         mag_ok = _finite_rows(mg, n)
+        skip = self.saturation.rows(np.where(acc_ok[:, None], acc, np.nan))
         use = _finite_rows(gy, n, MAX_GYRO) & np.isfinite(dts) & (dts >= 0)
         if self._vqf is None:  # dt 0 cannot start VQF: rows before the first dt > 0 fall back
             started = np.flatnonzero(use & (dts > 0))
@@ -771,7 +789,7 @@ class FusedMethod:
             if not started:
                 gaps = gaps[gaps > 0]
             d_use[gaps] = self._ts
-            a_in = np.ascontiguousarray(np.where(acc_ok[:, None], acc, 0.0)[use])
+            a_in = np.ascontiguousarray(np.where((acc_ok & ~skip)[:, None], acc, 0.0)[use])
             m_in = (np.ascontiguousarray(np.where(mag_ok[:, None], mg, 0.0)[use]) if mg is not None
                     else np.zeros((int(use.sum()), 3)))
             res = self._update_batch(f, gy[use], d_use, a_in, m_in, gaps)
@@ -785,6 +803,7 @@ class FusedMethod:
             out['roll'][use] = roll
             out['valid'][use] = (acc_ok & mag_ok)[use]
         out['fallback'] = fallback
+        out['accel_skipped'] = skip
         return out
 
 

@@ -40,6 +40,7 @@ from wimu_ros.bag import cdr_fast
 from wimu_ros.core import calibration as core_calibration
 from wimu_ros.core import constraint as core_constraint
 from wimu_ros.core import orientation as core_orientation
+from wimu_ros.core import saturation as core_saturation
 from wimu_ros.core import units
 from wimu_ros.core.clocks import PAUSE_S, ClockAligner, ClockFeed
 from wimu_ros.core.pairing import Pairer
@@ -174,6 +175,8 @@ class SensorTrack:
         self.fused = cfg['method'] == 'fused'
         self.fallbacks = 0
         self._without_gyro = False
+        self.clips = core_saturation.SaturationLog(f'{self.where}/imu/data_raw')
+        """fused: the accelerometer's clipped shocks (core.saturation), one WARN, then /diagnostics."""
         self.said_dropped: set[str] = set()
         self.node_clocks_fresh = node.clock_notes
 
@@ -291,6 +294,7 @@ class SensorTrack:
         res = self.method.update(accel, mag if self.use_mag else None, gyro, dt)
         if self.fused:
             self._note_fallback(bool(res.fallback), gyro is None)
+            self._note_clip(stamp, res.accel_skipped)
         if self.corrector is None:
             self.publish(imu, res, res.quat.tolist())
             return
@@ -325,6 +329,17 @@ class SensorTrack:
         elif not fallback and self._without_gyro:
             self._without_gyro = False
             self.logger.info(f'{self.prefix}: gyroscope samples again: method used: fused')
+
+    def _note_clip(self, stamp_ns: int, skipped: bool) -> None:
+        """The accelerometer's clips by time; the first said once (the counts then on /diagnostics)."""
+        first = skipped and not self.clips.spans
+        self.clips.add_one(stamp_ns * 1e-9, skipped)
+        if first:
+            sat = self.method.saturation
+            self.logger.warning(f'{self.where}/imu/data_raw: the accelerometer saturated (an axis at its range, '
+                                f'{sat.range_text()}): such samples and the rest of their shocks are not used '
+                                f'for the tilt (the gyroscope alone turns the orientation there); counts on '
+                                f'/diagnostics (wimu accelerometer {self.where}/imu/data_raw)')
 
     @staticmethod
     def publish_released(rel) -> None:
@@ -405,7 +420,9 @@ class OrientationNode(Node):
             f"{', '.join(t.where + '/imu/data_raw' for t in self.tracks)}"
             + (f"; constraints ({cfg['constraint_mode']}): " + ', '.join(s.describe() for s in specs)
                if specs else ''))
-        if self.corrector is not None or not wimu_sensors:  # joints' confidence; other IMUs' input checks
+        self.input_statuses = self.corrector is not None or not wimu_sensors
+        """Joints' confidence; other IMUs' input checks (a status each, every second)."""
+        if self.input_statuses or cfg['method'] == 'fused':  # (fused: an accelerometer's clips, once seen)
             self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', DIAGNOSTICS_QOS)
             self.create_timer(1.0, self.publish_diagnostics)
 
@@ -481,7 +498,8 @@ class OrientationNode(Node):
 
     def publish_diagnostics(self) -> None:
         """One status per joint: confidence of the heading it observes (core.constraint.diagnostics);
-        one per sensor's input (core.units.input_status: units, dropped samples, its clock)."""
+        one per sensor's input (core.units.input_status: units, dropped samples, its clock); one per
+        sensor whose accelerometer saturated (core.saturation.SaturationLog.status), from its first clip."""
         arr = DiagnosticArray()
         arr.header.stamp = self.get_clock().now().to_msg()
         now = time.monotonic()
@@ -489,9 +507,15 @@ class OrientationNode(Node):
             found = list(core_constraint.diagnostics(self.corrector)) if self.corrector is not None else []
             for t in self.tracks:
                 t.settle_clock(now)
-                state, notes, offset = t.clock_state()
-                found.append(units.input_status(t.where, t.check, state, notes, offset,
-                                                (t.clock.shift_ns or 0) if t.clock is not None else 0, t.no_field))
+                if self.input_statuses:
+                    state, notes, offset = t.clock_state()
+                    found.append(units.input_status(t.where, t.check, state, notes, offset,
+                                                    (t.clock.shift_ns or 0) if t.clock is not None else 0,
+                                                    t.no_field))
+                if t.clips.spans:
+                    found.append(t.clips.status(t.method.saturation))
+        if not found:
+            return
         for d in found:
             arr.status.append(DiagnosticStatus(level=bytes([d.level]), name=d.name, message=d.message,
                                                hardware_id='wimu_orientation',

@@ -1,0 +1,177 @@
+"""Accelerometer saturation (core.saturation, issue 17): clipped samples found as flat tops at
+the sensor's range, kept out of the fused filter's tilt; nothing changes where nothing clips."""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from wimu_ros.core import saturation as sat
+from wimu_ros.core.orientation import FusedMethod
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO / 'benchmarks'))
+import robust as rb  # noqa: E402  (the robustness matrix's recordings: the impacts stand-in)
+
+G = sat.G
+CLIP = 4.0 * G
+
+
+def _sequence() -> np.ndarray:
+    """At rest (gravity on z) with flat tops of +4 g on x and one on y (constructed)."""
+    a = np.tile([0.0, 0.0, G], (40, 1))
+    a[[5, 6, 7], 0] = CLIP            # a flat top: hits 1, 2, 3 -> the third is clipped
+    a[8, 0] = 20.0                    # the shock's tail (norm above 1.5 g): skipped
+    a[9, 0] = 2.0                     # back under 1.5 g: used again
+    a[15, 0] = CLIP                   # one sample at the level taken for the range: clipped
+    a[20, 1] = -CLIP                  # y's first at that value: the same range (one setting for all axes)
+    a[21, 1] = -14.0                  # the tail
+    a[22, 1] = -14.0                  # and on
+    a[25, 0] = 18.0                   # large but under the range, no clip before it: used
+    a[30, 0] = 45.0                   # beyond x's level: that was no range, a new level
+    a[31, 0] = CLIP                   # no longer at a range
+    a[35, 2] = 2.5 * G                # a large vertical reading, once: used
+    return a
+
+
+SKIPPED = [7, 8, 15, 20, 21, 22]
+CLIPPED = [7, 15, 20]
+
+
+def test_detector_finds_exactly_the_clipped_samples_of_a_constructed_sequence():
+    d = sat.SaturationDetector()
+    got = d.rows(_sequence())
+    assert np.flatnonzero(got).tolist() == SKIPPED
+    assert (d.clipped, d.skipped) == (len(CLIPPED), len(SKIPPED))
+    assert d.found == {0: CLIP}      # x+ at 39.2266 m/s^2
+    assert d.range_text() == 'x +39.23 m/s^2 (up to 4.00 g)'
+    one = sat.SaturationDetector()   # streaming: the same, and the same across batch boundaries
+    assert [i for i, a in enumerate(_sequence()) if one.step(a)] == SKIPPED
+    parts = sat.SaturationDetector()
+    cut = np.concatenate([parts.rows(_sequence()[a:b]) for a, b in ((0, 7), (7, 8), (8, 21), (21, 40))])
+    assert np.flatnonzero(cut).tolist() == SKIPPED
+
+
+def test_a_known_range_clips_from_the_first_sample_and_nan_ends_a_shock():
+    a = _sequence()
+    a[12] = np.nan
+    d = sat.SaturationDetector(limits=(np.full(3, -CLIP), np.full(3, CLIP)))
+    got = d.rows(a)
+    # 5, 6 now clipped at once (the range known); 30 beyond it and 31 at it: clipped too
+    assert np.flatnonzero(got).tolist() == [5, 6, 7, 8, 15, 20, 21, 22, 30, 31]
+    b = np.tile([0.0, 0.0, G], (6, 1))
+    b[[1, 3], 0] = CLIP
+    b[2] = np.nan  # not judged: ends the shock, 3 is a new one
+    log = sat.SaturationLog('/x/imu/data_raw')
+    skipped = sat.SaturationDetector(limits=(np.full(3, -CLIP), np.full(3, CLIP))).rows(b)
+    log.add(np.arange(6) * 0.5 + 100.0, skipped)
+    assert log.spans == [[100.5, 100.5], [101.5, 101.5]]
+
+
+def test_two_equal_readings_at_a_peak_are_not_a_clip():
+    """A smooth peak read twice at the same value (BROAD's fast translation trial has such pairs at
+    3.00 g, its stationary-magnet trial at 2.40 g) is not a range: three hits are needed."""
+    a = np.tile([0.0, 0.0, G], (12, 1))
+    a[[3, 4], 0] = 29.45
+    a[[8, 9], 0] = 25.0
+    d = sat.SaturationDetector()
+    assert not d.rows(a).any() and d.clipped == 0
+
+
+def _tilt_rmse(rec, k: int, detect: bool) -> tuple[float, int]:
+    t = rec.true_t[k]
+    g, a, _ = rec.signals[k]
+    f = FusedMethod(preset='default', detect_clipping=detect)
+    out = f.batch(a, None, g, np.diff(np.concatenate([[t[0] - 0.01], t])))
+    up = Rotation.from_quat(out['quat6d']).as_matrix()[:, 2, :]
+    true_up = rec.truth[k](t)[:, 2, :]
+    e = np.degrees(np.arccos(np.clip(np.sum(up * true_up, axis=1), -1.0, 1.0)))[t > 10.0]
+    return float(np.sqrt(np.mean(e ** 2))), int(out['accel_skipped'].sum())
+
+
+def test_clipped_impacts_tilt_error_drops_against_the_truth():
+    """robust.py's impacts stand-in (a 30 ms shock of 6-12 g every 6 s, clipped at 4 g; seed 0):
+    the 6D tilt's RMSE after 10 s against the true orientation, both sensors."""
+    rec = rb.make(next(c for c in rb.CASES if c.name == 'impacts, clipped at 4 g'), 0)
+    for k, (before, after, skipped) in enumerate(((1.177, 0.617, 19), (1.221, 0.794, 17))):
+        e_raw, n_raw = _tilt_rmse(rec, k, False)
+        e, n = _tilt_rmse(rec, k, True)
+        assert n_raw == 0 and n == skipped
+        assert e_raw == pytest.approx(before, abs=5e-3) and e == pytest.approx(after, abs=5e-3)
+        assert e < 0.7 * e_raw
+
+
+def test_fast_unclipped_impacts_are_not_taken_for_clips():
+    """The same shocks (6-12 g) never clipped (a 16 g range) and read with a 16-bit converter's
+    steps: nothing found, the output bit for bit that of VQF given every sample."""
+    rec = rb.make(rb.Case('impacts, 16 g range', clip_g=16.0), 0)
+    lsb = 16.0 * G / 32768.0
+    for k in range(2):
+        t = rec.true_t[k]
+        g, a, m = rec.signals[k]
+        a = np.round(a / lsb) * lsb
+        assert np.max(np.linalg.norm(a, axis=1)) > 6.0 * G
+        dts = np.diff(np.concatenate([[t[0] - 0.01], t]))
+        on = FusedMethod(preset='default').batch(a, m, g, dts)
+        off = FusedMethod(preset='default', detect_clipping=False).batch(a, m, g, dts)
+        assert not on['accel_skipped'].any()
+        assert np.array_equal(on['quat'], off['quat']) and np.array_equal(on['quat6d'], off['quat6d'])
+
+
+def test_update_equals_batch_with_clips():
+    rec = rb.make(next(c for c in rb.CASES if c.name == 'impacts, clipped at 4 g'), 1)
+    t = rec.true_t[1]
+    g, a, m = rec.signals[1]
+    dts = np.diff(np.concatenate([[t[0] - 0.01], t]))
+    bulk = FusedMethod(preset='default')
+    outs = [bulk.batch(a[i:i + 97], m[i:i + 97], g[i:i + 97], dts[i:i + 97]) for i in range(0, len(t), 97)]
+    one = FusedMethod(preset='default')
+    res = [one.update(a[i], m[i], g[i], dts[i]) for i in range(len(t))]
+    skipped = np.concatenate([o['accel_skipped'] for o in outs])
+    assert skipped.sum() == 17 and np.array_equal(skipped, [r.accel_skipped for r in res])
+    np.testing.assert_allclose(np.concatenate([o['quat'] for o in outs]), [r.quat for r in res], rtol=0, atol=1e-12)
+    assert (bulk.saturation.clipped, one.saturation.clipped) == (15, 15)
+
+
+def test_wimu_process_says_the_clips_once_per_sensor_with_their_spans(tmp_path):
+    """The impacts bag through ``wimu process`` (in process): one warning per sensor naming the
+    range, the counts and the shocks' times; the plain recording says nothing of it."""
+    from wimu_ros.bag.processor import ProcessOptions, process
+    for name, expect in (('impacts, clipped at 4 g', True), ('plain (reference)', False)):
+        case = next(c for c in rb.CASES if c.name == name)
+        rec = rb.make(case, 0)
+        src = tmp_path / f'{expect}.bag'
+        rb.write_bag(src, case, rec)
+        opts = ProcessOptions(method='fused', prefixes=list(rec.prefixes[:2]), fused_preset='default')
+        report = process(src, tmp_path / f'{expect}_out.bag', opts)
+        notes = [w for w in report.warnings if 'accelerometer saturated' in w]
+        if not expect:
+            assert notes == []
+            continue
+        assert len(notes) == 2, report.warnings
+        a = next(w for w in notes if w.startswith('/lab/a/imu/data_raw: '))
+        assert '15 samples with an axis at its range (x -39.23, y +39.23, z +39.23, z -39.23 m/s^2 (up to 4.00 g))' in a
+        assert 'in 8 shocks (22.79-22.81 s, 29.37-29.38 s, ' in a and '4 more in the same shocks' in a
+        assert 'were not used for the tilt' in a
+
+
+def test_the_simulators_recordings_never_clip_and_are_unchanged():
+    """The package's simulator (free motion, fast, 100 Hz, both accelerometer models) stays under
+    1.5 g: nothing is judged, and the fused output is bit for bit VQF's given every sample."""
+    from wimu_ros.core import shimmer
+    from wimu_ros.core import simulate as sm
+    for fast_model in (False, True):
+        s = sm.simulate_session('free', rate_hz=100.0, speed='fast', gyro=True, seed=0,
+                                sensors=sm.default_sensors(2, fast=fast_model))
+        for sen in s.sensors:
+            raw = s.raw[sen.node_id]
+            acc, gyr = sen.accel_model.to_si(raw.accel), shimmer.GYRO.to_si(raw.gyro)
+            mag = shimmer.MAG.to_si(raw.mag)
+            on = FusedMethod(preset='shimmer')
+            out = on.batch(acc, mag, gyr, 0.01)
+            ref = FusedMethod(preset='shimmer', detect_clipping=False).batch(acc, mag, gyr, 0.01)
+            assert on.saturation.skipped == 0 and not out['accel_skipped'].any()
+            assert np.array_equal(out['quat'], ref['quat']) and np.array_equal(out['quat6d'], ref['quat6d'])
