@@ -190,11 +190,13 @@ class SaturationLog:
         shown = ', '.join(f'{a - t0:.2f}-{b - t0:.2f} s' if b > a else f'{a - t0:.2f} s'
                           for a, b in self.spans[:MAX_SPANS])
         more = len(self.spans) - MAX_SPANS
-        return (f'{self.where}: the accelerometer saturated: {detector.clipped} samples with an axis at its range '
-                f'({detector.range_text()}) in {len(self.spans)} shocks ({shown}'
-                + (f' and {more} more' if more > 0 else '') + ' after the first sample); those and '
-                f'{detector.skipped - detector.clipped} more in the same shocks were not used for the tilt '
-                '(the gyroscope alone turned the orientation there)')
+        tail = detector.skipped - detector.clipped
+        return (f'{self.where}: the accelerometer saturated: {_count(detector.clipped, "sample")} with an axis at '
+                f'its range ({detector.range_text()}) in {_count(len(self.spans), "shock")} ({shown}'
+                + (f' and {more} more' if more > 0 else '') + ' after the first sample); '
+                + (f'those and {tail} more in the same shocks were' if tail else
+                   'those were' if detector.clipped > 1 else 'it was')
+                + ' not used for the tilt (the gyroscope alone turned the orientation there)')
 
     def status(self, detector: SaturationDetector):
         """The /diagnostics status of the sensor's accelerometer (core.health.HealthStatus): WARN
@@ -205,3 +207,7 @@ class SaturationLog:
                   ('shocks', str(len(self.spans)))]
         return HealthStatus(WARN if note else OK, f'wimu accelerometer {self.where}',
                             note or 'not saturated', 'wimu_orientation', values)
+
+
+def _count(n: int, word: str) -> str:
+    return f'{n} {word}' + ('' if n == 1 else 's')
