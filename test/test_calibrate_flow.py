@@ -347,8 +347,9 @@ def test_ellipsoid_from_bag_via_wimu_cli(tmp_path, capsys):
     # a missing prefix and a bag without enough orientations: clear refusals, no file
     rc = cli.main(['calibrate', '--method', 'ellipsoid', '--from-bag', str(bag), '--prefix', '/imu',
                    '--out', str(tmp_path / 'x.yaml')])
-    assert rc == 1
-    assert f'calibration refused: {bag}: topic /imu/imu/data_raw not found' in capsys.readouterr().err
+    assert rc == 2        # a bad setting, as wimu process's and calibrate-axes' --prefix
+    assert capsys.readouterr().err.splitlines() == [
+        f'wimu calibrate: error: --prefix /imu: {bag} has no /imu/imu/data_raw (IMU prefixes in it: /wimu/forearm)']
     flat = tmp_path / 'flat'
     Rs = Rotation.from_euler('z', np.linspace(0, 6, 200)[:, None]).as_matrix()
     acc, mag, gyro = tumble(truth, 200, rotations=Rs, hold=1)

@@ -28,7 +28,7 @@ import numpy as np
 from wimu_ros.core import calib_procedure as proc
 from wimu_ros.core import calibration as cal
 from wimu_ros.core.protocols import PACKETS, UNITS
-from wimu_ros.core.settings import CalibrationSettings, DriverSettings, add_flag
+from wimu_ros.core.settings import CalibrationSettings, DriverSettings, SettingError, add_flag
 from wimu_ros.core.types import RawSample
 from wimu_ros.links.registry import SOURCES, protocol_for
 
@@ -169,7 +169,7 @@ def open_link(args, node_id: int) -> LinkSource:
 
 def read_bag_si(bag: str, prefix: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(accel, mag, gyro) SI rows from ``P/imu/data_raw`` and ``P/imu/mag`` of a bag."""
-    from wimu_ros.bag.reader import BagReader, normalize_prefix
+    from wimu_ros.bag.reader import BagReader, imu_prefixes, normalize_prefix
     p = normalize_prefix(prefix)  # the rule of every --prefix ('lab/a' is '/lab/a')
     want = {f'{p}/imu/data_raw': 'imu', f'{p}/imu/mag': 'mag'}
     acc, gyr, mag = [], [], []
@@ -178,6 +178,9 @@ def read_bag_si(bag: str, prefix: str) -> tuple[np.ndarray, np.ndarray, np.ndarr
     except (OSError, ValueError) as exc:
         raise cal.CalibrationError(str(exc)) from None
     try:
+        if f'{p}/imu/data_raw' not in reader.topics:   # a prefix the bag has not: a bad setting
+            raise SettingError(f"--prefix {prefix}: {bag} has no {p}/imu/data_raw (IMU prefixes in it: "
+                               f"{', '.join(imu_prefixes(reader.topics)) or 'none'})")
         for topic in want:
             if topic not in reader.topics:
                 raise cal.CalibrationError(f'{bag}: topic {topic} not found (bag has {sorted(reader.topics)})')
@@ -296,7 +299,7 @@ def port_missing(args) -> bool:
 
 def run(args, inp: Optional[TextIO] = None, out: Optional[TextIO] = None) -> int:
     """Entry point (default stdin/stdout): 0 written, 1 aborted or refused (message on
-    stderr), 2 a ``--port`` that does not exist."""
+    stderr), 2 a ``--port`` that does not exist or a ``--prefix`` the bag has not."""
     inp = sys.stdin if inp is None else inp
     out = sys.stdout if out is None else out
     if port_missing(args):
@@ -307,6 +310,9 @@ def run(args, inp: Optional[TextIO] = None, out: Optional[TextIO] = None) -> int
         if args.from_bag:
             return _from_bag(args, out)
         return calibrate_live(args, inp, out)
+    except SettingError as exc:
+        print(f'wimu calibrate: error: {exc}', file=sys.stderr)
+        return 2
     except proc.Aborted as exc:
         print(f'calibration aborted, nothing written for this sensor: {exc}', file=sys.stderr)
     except cal.CalibrationError as exc:
