@@ -175,3 +175,19 @@ def test_the_simulators_recordings_never_clip_and_are_unchanged():
             ref = FusedMethod(preset='shimmer', detect_clipping=False).batch(acc, mag, gyr, 0.01)
             assert on.saturation.skipped == 0 and not out['accel_skipped'].any()
             assert np.array_equal(out['quat'], ref['quat']) and np.array_equal(out['quat6d'], ref['quat6d'])
+
+
+def test_the_wimu_sensors_adc_rails_are_found_through_their_calibration():
+    """A Shimmer2r accelerometer (1.5 g setting) whose 12-bit ADC reads 4095 on one chip axis and
+    0 on another in three shocks, through the default calibration (a signed axis permutation):
+    the rails are flat tops in SI too (+-2.07 g), found from the third hit on."""
+    from wimu_ros.core import shimmer
+    counts = np.tile([2048.0, 2048.0, 2048.0 + 101.0 * G], (30, 1))
+    for k in (4, 12, 20):
+        counts[k, 0] = shimmer.ADC_MAX     # x chip axis at its top rail
+        counts[k + 1, 1] = 0.0             # y chip axis at its bottom rail
+    si = shimmer.ACCEL_1_5G.to_si(counts)
+    d = sat.SaturationDetector()
+    assert np.flatnonzero(d.rows(si)).tolist() == [20, 21]
+    # x reads -(4095 - 2048) / 101 m/s^2 (the axis turned), y +2048 / 101
+    assert d.found == {1: pytest.approx(2047 / 101.0, abs=1e-12), 2: pytest.approx(2048 / 101.0, abs=1e-12)}
