@@ -605,10 +605,49 @@ class AxesRefusals:
         self.said_at = t
         return True
 
-def _axis_row(t: float, raw: tuple) -> tuple:
-    """A row of the axis estimate's data: (t, gyr_a, gyr_b, acc_a, acc_b, q_a, q_b, the two
-    sensors' clean fields (mag_a, mag_b) or None)."""
-    return (t,) + tuple(raw[:6]) + ((raw[6] if len(raw) > 6 else None),)
+class AxisRow(NamedTuple):
+    """One pair of the axis estimate's data (``JointEstimator.add``'s ``raw``, built by
+    ``ChainCorrector._one``): the child's stamp (s), both sensors' gyro and accelerometer
+    samples and 6D quaternions (A the parent, B the child)."""
+
+    t: float
+    gyr_a: Sequence[float]
+    gyr_b: Sequence[float]
+    acc_a: Sequence[float]
+    acc_b: Sequence[float]
+    q_a: Sequence[float]
+    q_b: Sequence[float]
+    fields: Optional[tuple] = None
+    """(mag_a, mag_b): both sensors' clean fields where they agree (combined mode), else None
+    (a still parent's axis choice, ``_still_parent_axes``)."""
+
+
+class SensorLatest:
+    """A sensor's newest sample as its child joints pair with it (``ChainCorrector.latest``):
+    ``q6`` its 6D quaternion (x, y, z, w); ``clean`` its field passed the norm and dip checks
+    (combined mode, a ball joint's sensors); ``mag_delta`` VQF's 9D heading minus its 6D one
+    (rad); ``raw`` (gyro, accel) for the axis estimate or None; ``field`` its field check's last
+    values (``_MagCheck.last``, for ``_fields_agree``); ``loose`` its field within the ball
+    joint's looser tolerances; ``mag`` the field where clean in combined mode, else None
+    (``AxisRow.fields``). One record per sensor, updated in place by each sample (``set``):
+    read it at once, never keep it. (The live hot path: a NamedTuple made per sample cost
+    0.2-0.6 us of CPU per sample more than the plain tuple this was; this costs the same.)"""
+
+    __slots__ = ('q6', 'clean', 'mag_delta', 'raw', 'field', 'loose', 'mag')
+
+    def __init__(self) -> None:
+        self.set((0.0, 0.0, 0.0, 1.0), False, 0.0, None, None, False, None)
+
+    def set(self, q6: Sequence[float], clean: bool, mag_delta: float, raw: Optional[tuple], field: Any,
+            loose: bool, mag: Optional[tuple]) -> SensorLatest:
+        self.q6 = q6
+        self.clean = clean
+        self.mag_delta = mag_delta
+        self.raw = raw
+        self.field = field
+        self.loose = loose
+        self.mag = mag
+        return self
 
 
 _AXES = itemgetter(1, 2)
@@ -690,24 +729,23 @@ class JointEstimator:
         own = 'magnetometer' if self.spec.kind == 'ball' else 'constraint'
         return self.sources.count(own) >= n
 
-    def _collect_axes(self, t: float, raw: Optional[tuple]) -> None:
-        """Pairs for the axis estimate (rows (t, gyr_a, gyr_b, acc_a, acc_b, q_a, q_b, (mag_a,
-        mag_b) or None), ``_axis_row``); once ``axis_time`` s are in, the estimate starts (on the
+    def _collect_axes(self, t: float, raw: Optional[AxisRow]) -> None:
+        """Pairs for the axis estimate (``AxisRow``); once ``axis_time`` s are in, the estimate starts (on the
         executor, else at once) and takes effect at the first pair stamped ``axis_delay`` s after
         the last one collected (``_take_axes``), pairs until then are not collected."""
         if self._axes_job is not None:
             if t >= self._axes_due:
                 self._take_axes()
             elif raw is not None:
-                self._backlog.append(_axis_row(t, raw))
+                self._backlog.append(raw)
             return
         if raw is None:
             return
-        self._calib.append(_axis_row(t, raw))
+        self._calib.append(raw)
         if self._moving_from is None:
-            if max(math.hypot(*raw[0]), math.hypot(*raw[1])) < AXIS_MOTION_RATE:  # at rest: no axes from it
-                if t - self._calib[0][0] > 2.0 * self.s.axis_time:  # (the last axis_time s of it kept)
-                    self._calib = [r for r in self._calib if t - r[0] <= self.s.axis_time]
+            if max(math.hypot(*raw.gyr_a), math.hypot(*raw.gyr_b)) < AXIS_MOTION_RATE:  # at rest: no axes from it
+                if t - self._calib[0].t > 2.0 * self.s.axis_time:  # (the last axis_time s of it kept)
+                    self._calib = [r for r in self._calib if t - r.t <= self.s.axis_time]
                 return
             self._moving_from = t
             self._rest = len(self._calib) - 1
@@ -718,14 +756,14 @@ class JointEstimator:
         self._backlog = self._calib  # the rest before the motion too: turned once the axes are known
         rows = self._calib[self._rest:]
         self._calib, self._rest, self._moving_from = [], 0, None
-        self._axes_due = rows[-1][0] + self.s.axis_delay
-        self._axes_span = (rows[0][0], rows[-1][0])
+        self._axes_due = rows[-1].t + self.s.axis_delay
+        self._axes_span = (rows[0].t, rows[-1].t)
         if self.executor is not None:
             self._axes_job = self.executor.submit(self._axes_from, rows)
         else:
             self._axes_job = _Done(self._axes_from(rows))
         if not self.refusals.count:  # (after a refusal the status goes on saying how it stands)
-            self.axes_message = f'estimating the joint axes from {rows[-1][0] - rows[0][0]:.1f} s of motion'
+            self.axes_message = f'estimating the joint axes from {rows[-1].t - rows[0].t:.1f} s of motion'
 
     def _take_axes(self) -> None:
         """The axis estimate's outcome (waiting for the worker if it is not done yet)."""
@@ -751,14 +789,14 @@ class JointEstimator:
 
     def _backfill(self, rows: list) -> None:
         """The pairs collected while the axes were not known (the estimate's and those since,
-        rows (t, gyr_a, gyr_b, acc_a, acc_b, q_a, q_b)) through the window estimates with the
+        ``AxisRow``s) through the window estimates with the
         axes now known, as ``add`` takes them: the heading offset is then established as if the
         axes had been given from the start of the data, and its estimates reach back there (a
         start hold turns its samples by them, ``offset_back``). Hinge, 60 s at 100 Hz, held-out-like
         (benchmarks/constraint.py): the offset is good from the first sample published after
         the axes; before, the first window after them was the only estimate."""
         for r in rows:
-            self._pair(r[0], r[5], r[6], None)
+            self._pair(r.t, r.q_a, r.q_b, None)
 
     def _axes_from(self, rows: list) -> AxesOutcome:
         """The estimate from the collected rows (pure: runs on a worker)."""
@@ -766,12 +804,12 @@ class JointEstimator:
         if est is None:
             words = 'axes not given and core.joint_axes is not available'
             return AxesOutcome(False, None, None, words, None, 'unavailable', words)
-        arr = [np.array([r[k] for r in rows], dtype=float) for k in range(1, 7)]
+        arr = [np.array([r[k] for r in rows], dtype=float) for k in range(1, 7)]  # AxisRow's gyr_a .. q_b
         # the rate of these samples from their stamps (core.rate); the configured one if they cannot tell
-        rate = estimate_rate(np.array([r[0] for r in rows], dtype=float)) or self.rate_hz
+        rate = estimate_rate(np.array([r.t for r in rows], dtype=float)) or self.rate_hz
         try:
             res = est(arr[0], arr[1], arr[2], arr[3], rate, quat_a=arr[4], quat_b=arr[5],
-                      t0=rows[0][0] - (rows[0][0] if self.t_origin is None else self.t_origin))
+                      t0=rows[0].t - (rows[0].t if self.t_origin is None else self.t_origin))
         except Exception as exc:  # the estimator refused this data: try the next span
             return AxesOutcome(False, None, None, f'axis estimation failed: {exc}', None, 'failed',
                                f'axis estimation failed: {exc}')
@@ -814,7 +852,7 @@ class JointEstimator:
         from . import joint_axes
         if res.excitation >= joint_axes.MIN_EXCITATION:
             return None  # (refused as a misfit: not a hinge)
-        mags = np.array([(np.nan,) * 6 if r[7] is None else tuple(r[7][0]) + tuple(r[7][1]) for r in rows],
+        mags = np.array([(np.nan,) * 6 if r.fields is None else tuple(r.fields[0]) + tuple(r.fields[1]) for r in rows],
                         dtype=float).reshape(-1, 6)
         fa, fb = rotate_rows(arr[4], mags[:, :3]), rotate_rows(arr[5], mags[:, 3:])  # the fields in the 6D frames
         md = _wrap(np.arctan2(fa[:, 1], fa[:, 0]) - np.arctan2(fb[:, 1], fb[:, 0]))  # NaN without both fields
@@ -846,10 +884,10 @@ class JointEstimator:
         self._quick = True
 
     def add(self, t: float, q_a: Sequence[float], q_b: Sequence[float],
-            mag_delta: Optional[float] = None, raw: Optional[tuple] = None) -> None:
+            mag_delta: Optional[float] = None, raw: Optional[AxisRow] = None) -> None:
         """One pair at child stamp t (s). ``mag_delta``: the magnetometers' heading
         offset dB - dA when both fields are clean (combined mode), else None.
-        ``raw``: (gyr_a, gyr_b, acc_a, acc_b, q_a, q_b) for the axis estimate."""
+        ``raw``: the pair's ``AxisRow`` (its ``t`` is t) for the axis estimate, or None."""
         s = self.s
         window = s.hinge_window if self.spec.kind == 'hinge' else s.window
         if self.t_origin is None:
@@ -1121,7 +1159,9 @@ class ChainCorrector:
         """``check_mag``'s state: ball sensors with a field sample; first stamp (ns) of the others."""
         self.queues: dict[str, deque] = {p: deque() for p in order}
         self.last_pushed: dict[str, Optional[float]] = {p: None for p in order}
-        self.latest: dict[str, Optional[tuple]] = {p: None for p in order}
+        self.latest: dict[str, Optional[SensorLatest]] = {p: None for p in order}
+        """each sensor's newest sample (None before its first): ``_records[p]`` once it came."""
+        self._records = {p: SensorLatest() for p in order}
         self.seen: dict[str, Optional[float]] = {p: None for p in order}
         """each sensor's last stamp through ``_one`` with a gyroscope (dropouts: ``MAX_GAP``)."""
         self.mag_checks = {p: _MagCheck(settings.mag_learn_time, settings.mag_norm_tol, settings.mag_dip_tol)
@@ -1164,7 +1204,7 @@ class ChainCorrector:
         if self.mode != 'combined':
             return 0.0
         lat = self.latest[self.root_of(p)]
-        return lat[2] if lat is not None else 0.0
+        return lat.mag_delta if lat is not None else 0.0
 
     def push(self, prefix: str, stamp: float, quat6: Sequence[float], quat9: Sequence[float],
              vqf_delta: float = 0.0, mag: Optional[Sequence[float]] = None, ok: bool = True,
@@ -1271,20 +1311,21 @@ class ChainCorrector:
         clean = (self.mode == 'combined' or p in self.mag_prefixes) and check.clean(stamp, q6, mag)
         s = self.s
         loose = check.dev is not None and check.dev[0] <= s.ball_norm_tol and check.dev[1] <= s.ball_dip_tol
-        self.latest[p] = (q6, clean, vd, raw, check.last, loose, mag if clean and self.mode == 'combined' else None)
+        own = mag if clean and self.mode == 'combined' else None
+        self.latest[p] = self._records[p].set(q6, clean, vd, raw, check.last, loose, own)
         if p not in self.parent:
             return Released(p, stamp, q9 if self.mode == 'combined' else q6, False, payload)
         par = self.latest[self.parent[p]]
         if par is not None and stamp - self.seen[self.parent[p]] <= MAX_GAP:  # no pair with a parent gone
-            ok = (loose and par[5]) if self.joints[p].spec.kind == 'ball' else (clean and par[1])
-            md = wrap(vd - par[2]) if (ok and self._fields_agree(check.last, par[4])) else None
-            rw = None if raw is None or par[3] is None else (
-                par[3][0], raw[0], par[3][1], raw[1], par[0], q6,
-                # both fields where clean and alike (a still parent's axis choice, ``_still_parent_axes``)
-                None if md is None or par[6] is None or self.latest[p][6] is None else (par[6], self.latest[p][6]))
+            ok = (loose and par.loose) if self.joints[p].spec.kind == 'ball' else (clean and par.clean)
+            md = wrap(vd - par.mag_delta) if (ok and self._fields_agree(check.last, par.field)) else None
             j = self.joints[p]
+            rw = None if raw is None or par.raw is None or j.has_axes else AxisRow(  # (only while collecting)
+                stamp, par.raw[0], raw[0], par.raw[1], raw[1], par.q6, q6,
+                # both fields where clean and alike (a still parent's axis choice, ``_still_parent_axes``)
+                None if md is None or par.mag is None or own is None else (par.mag, own))
             n_est, n_ref, had = len(j.estimates), j.refusals.count, j.axis_a is not None
-            j.add(stamp, par[0], q6, md, rw)
+            j.add(stamp, par.q6, q6, md, rw)
             if j.refusals.count != n_ref or (not had and j.axis_a is not None):
                 self.axes_news.append(j)  # (the live node says it: ``axes_lines``)
             if self.log_diagnostics and (len(j.estimates) != n_est or j.refusals.count != n_ref):
@@ -1415,7 +1456,7 @@ class ChainCorrector:
             rc, par = rc[taken], par[taken]
             q_a = q6[ra[np.maximum(par, 0)]] if len(ra) else np.zeros((len(rc), 4))
             if np.any(par < 0):
-                q_a[par < 0] = self.latest[a][0]
+                q_a[par < 0] = self.latest[a].q6
             events += [(int(rc[k]), c, w) for k, w in j._add_bulk(stamps[rc], q_a, q6[rc])]
         events.sort(key=itemgetter(0))
         for at, c, w in events:
@@ -1434,7 +1475,7 @@ class ChainCorrector:
                 check = self.mag_checks[p]
                 loose = check.dev is not None and check.dev[0] <= self.s.ball_norm_tol \
                     and check.dev[1] <= self.s.ball_dip_tol
-                self.latest[p] = (tuple(e[1]), False, float(vd[k]), e[7], check.last, loose, None)
+                self.latest[p] = self._records[p].set(tuple(e[1]), False, float(vd[k]), e[7], check.last, loose, None)
                 self.seen[p] = float(stamps[k])
         quat = q6.copy()
         for c in self.joints:
