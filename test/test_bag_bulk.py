@@ -1,6 +1,7 @@
 """Bulk bag I/O: write_many / write_block / copy_sqlite / raw_chunks give the one-by-one results."""
 from __future__ import annotations
 
+import contextlib
 import sqlite3
 
 import numpy as np
@@ -272,3 +273,42 @@ def test_scratch_writer_on_apsw_writes_the_plain_writers_database(tmp_path, copy
     assert _tables(tmp_path / 'True' / 'bag') == _tables(tmp_path / 'False' / 'bag')
     got, counts, _ = _content(tmp_path / 'True' / 'bag')
     assert counts['/wimu/block'] == 10 and sum(counts.values()) == 500 + 1 + 99 + 10 + (copy == 'rows')
+
+
+def test_a_scratch_bag_left_by_an_exception_is_not_synced(tmp_path, monkeypatch):
+    """``BagWriter(scratch=True)`` (wimu process's bag under its temporary name, deleted after
+    an error) left by an exception (Ctrl-C: KeyboardInterrupt) closes without syncing its files
+    (it synced them before: seconds on a busy disk); finished, it is synced; any other bag
+    (``durable=False``: wimu simulate's) is synced on an exception too; and ``wimu process``
+    interrupted leaves nothing, having synced nothing."""
+    from wimu_ros.bag.processor import ProcessOptions, process
+    synced = []
+    real = wr.sync_tree
+    monkeypatch.setattr(wr, 'sync_tree', lambda folder: (synced.append(folder.name), real(folder)))
+    msgs = _messages()[:50]
+    for name, scratch, fail in (('scratch_fail', True, True), ('scratch_ok', True, False),
+                                ('unsynced_fail', False, True)):
+        with pytest.raises(KeyboardInterrupt) if fail else contextlib.nullcontext():
+            with wr.BagWriter(tmp_path / name, durable=False, scratch=scratch) as w:
+                w.write_many(msgs)
+                if fail:
+                    raise KeyboardInterrupt
+        assert not w._open
+        _, counts, _ = _content(tmp_path / name)  # closed, whole either way (metadata written)
+        assert sum(counts.values()) == 50
+    assert synced == ['scratch_ok', 'unsynced_fail']
+    synced.clear()
+
+    class Interrupted:  # Ctrl-C part way through wimu process
+        def update(self, done):
+            raise KeyboardInterrupt
+
+        def finish(self, text):
+            pass
+
+    with wr.BagWriter(tmp_path / 'src') as w:
+        w.write_many(_messages())
+    with pytest.raises(KeyboardInterrupt):
+        process(tmp_path / 'src', tmp_path / 'out', ProcessOptions(), Interrupted())
+    assert synced == [] and sorted(p.name for p in tmp_path.iterdir()) == ['scratch_fail', 'scratch_ok', 'src',
+                                                                           'unsynced_fail']

@@ -183,7 +183,9 @@ class BagWriter:
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                  tb: TracebackType | None) -> None:
-        self.close()
+        # a scratch bag left by an exception is deleted by its owner (wimu process): not synced
+        # (a Ctrl-C then waits for no fsync); every other bag is synced as it closes
+        self.close(sync=exc_type is None or not self.scratch)
 
     def add_topic(self, topic: str, msgtype: str, offered_qos: Sequence[Any] = ()) -> None:
         """Declare ``topic`` with ``msgtype``; a second call must name the same type."""
@@ -438,14 +440,15 @@ class BagWriter:
         """Serialise a rosbags message object and write it."""
         self.write_raw(topic, msgtype, stamp_ns, typestore().serialize_cdr(msg, msgtype))
 
-    def close(self) -> None:
+    def close(self, sync: bool = True) -> None:
         """Finish the bag (metadata and index); safe to call twice. Not ``durable``: its files
         are synced now, so that a caller that then renames the bag into place (``wimu
-        process``) publishes a complete one even across a power cut."""
+        process``) publishes a complete one even across a power cut; ``sync`` False: not
+        (a scratch bag closed by an exception, to be deleted: ``__exit__``)."""
         if self._open:
             self._open = False
             self._writer.close()
-            if not self.durable:
+            if not self.durable and sync:
                 sync_tree(self.path)
 
 
