@@ -3,6 +3,17 @@
 Custom message types are read from ``msg_defs/*.msg`` (the source tree, or
 ``share/wimu_ros/msg_defs`` of an install) and registered as
 ``wimu_ros/msg/<Name>``.
+
+``COMMON_FIELDDEFS`` restates 13 definitions rosbags' Jazzy store has, so that the bag tools
+that write and read only those (``wimu process``) never import rosbags' store modules:
+``rosbags.typesys.stores.ros2_jazzy`` imports the store of every distro before it (iron,
+humble, galactic, foxy, eloquent, dashing). Measured against a lazy ``get_typestore(
+Stores.ROS2_JAZZY)`` in ``store_for`` instead (2026-12-15 19:01-19:05 UTC, main ddd6715, load
+11-14, CPU time user+sys, 12 interleaved runs each): ``import wimu_ros.bag.processor`` and
+``store_for`` of the five message types 0.440 s against 0.534 s (median; +0.094 s, every
+run's difference +0.03 to +0.13 s), a short ``wimu process --method fused`` (40 s, two
+sensors at 100 Hz, 16,000 messages) 0.601 s against 0.702 s (+0.10 s). Above the ~0.03 s
+worth a second copy, so the copy stays (test_typestore checks it against Jazzy's).
 """
 from __future__ import annotations
 
