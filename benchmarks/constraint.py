@@ -334,6 +334,9 @@ CONDITIONS = (
                 seeds=2, estimate_axes=True, **kw)
       for extra, kw in (('', {}), (', start posture known', {'start_known': True}),
                         (', combined', {'mode': 'combined'}))),
+    # the same with the axes given (the floor of the estimated axes' rows above)
+    Condition('real traits, pendulum, 200 Hz, 3 min, axes given', rate_hz=200.0, duration=180.0, pendulum=True,
+              mount_deg=(20.0, 40.0), gyro_bias_deg=2.0, acc_bias=0.3, acc_scale=0.02, clock_ppm=50.0, seeds=2),
 )
 FINE_HZ = 1000.0
 """the truth is made on this grid, then sampled at the condition's (irregular) stamps."""
