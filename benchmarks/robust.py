@@ -156,6 +156,8 @@ CASES = (
          base=cb.Condition('x', duration=70.0, seeds=2), extra=('--fused-preset', 'large_bias')),
     Case('impacts, clipped at 8 g', clip_g=8.0),
     Case('impacts, clipped at 4 g', clip_g=4.0),
+    Case('impacts, clipped at 8 g, --accel-range 8', clip_g=8.0, extra=('--accel-range', '8')),
+    Case('impacts, clipped at 4 g, --accel-range 4', clip_g=4.0, extra=('--accel-range', '4')),
     Case('chain hinge /a:/b + elbow /b:/c', elbow_c=True),
     Case('chain hinge + elbow, axes estimated', elbow_c=True, estimate_axes=True),
     Case('namespaced /subject1/imu_thigh ...', elbow_c=True,

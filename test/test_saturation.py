@@ -191,3 +191,26 @@ def test_the_wimu_sensors_adc_rails_are_found_through_their_calibration():
     assert np.flatnonzero(d.rows(si)).tolist() == [20, 21]
     # x reads -(4095 - 2048) / 101 m/s^2 (the axis turned), y +2048 / 101
     assert d.found == {1: pytest.approx(2047 / 101.0, abs=1e-12), 2: pytest.approx(2048 / 101.0, abs=1e-12)}
+
+
+def test_a_range_given_in_g_finds_every_clipped_sample():
+    """``accel_range_g`` (the orientation node's parameter, ``wimu process --accel-range``): the
+    impacts stand-in clipped at 4 g with its range given: every one of the 19 clipped samples of
+    sensor A is found from the first shock on (the flat-top rule found 15), the tilt lower still."""
+    from wimu_ros.core.orientation import make_method
+    from wimu_ros.core.settings import OrientationSettings, SettingError
+    rec = rb.make(next(c for c in rb.CASES if c.name == 'impacts, clipped at 4 g'), 0)
+    t = rec.true_t[0]
+    g, a, _ = rec.signals[0]
+    clipped = np.abs(a).max(axis=1) >= CLIP * (1 - 1e-12)
+    m = make_method(OrientationSettings(method='fused', fused_preset='default', accel_range_g=4.0), wimu_sensor=False)
+    out = m.batch(a, None, g, np.diff(np.concatenate([[t[0] - 0.01], t])))
+    assert int(clipped.sum()) == 19 and np.all(out['accel_skipped'][clipped])
+    assert (m.saturation.clipped, m.saturation.skipped) == (19, 23)
+    up = Rotation.from_quat(out['quat6d']).as_matrix()[:, 2, :]
+    e = np.degrees(np.arccos(np.clip(np.sum(up * rec.truth[0](t)[:, 2, :], axis=1), -1.0, 1.0)))[t > 10.0]
+    assert float(np.sqrt(np.mean(e ** 2))) < 0.617
+    plain = make_method(OrientationSettings(method='fused', fused_preset='default'), wimu_sensor=False)
+    assert plain.saturation.limits is None
+    with pytest.raises(SettingError, match="accel_range_g"):
+        OrientationSettings(method='fused', accel_range_g=1.0)

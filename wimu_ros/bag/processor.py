@@ -94,6 +94,7 @@ class ProcessOptions(Settings):
 
     method: str = shared(OrientationSettings, 'method')
     fused_preset: str = shared(OrientationSettings, 'fused_preset')
+    accel_range_g: float = shared(OrientationSettings, 'accel_range_g')
     history_size: int = shared(OrientationSettings, 'history_size')
     magnetic_inclination_deg: float = shared(OrientationSettings, 'magnetic_inclination_deg')
     rate_hz: float = shared(OrientationSettings, 'rate_hz')

@@ -25,6 +25,7 @@ def register(subparsers: argparse._SubParsersAction, name: str, help_text: str
     add_flag(p, o('method'))
     add_flag(p, j('max_skew'), more="as the joint_angles node's max_skew")
     add_flag(p, o('fused_preset'), more='REP 145 prefixes: the IMUs read with --prefix')
+    add_flag(p, o('accel_range_g'))
     for key in ('history_size', 'magnetic_inclination_deg', 'rate_hz'):
         add_flag(p, o(key))
     for key in ('definition', 'side', 'shoulder_sensor', 'elbow_sensor', 'trunk_sensor', 'trunk_timeout', 'chain'):

@@ -37,7 +37,7 @@ from . import frames
 from .limits import MAGNETIC_INCLINATION_DEG
 from .pairing import GAP_PERIODS, MAX_GAP
 from .registry import Registry
-from .saturation import SaturationDetector
+from .saturation import SaturationDetector, range_limits
 
 ArrayLike = Union[np.ndarray, list, tuple]
 
@@ -856,7 +856,8 @@ def make_method(settings, history_size: Optional[int] = None, magnetic_inclinati
 
     ``settings``: the orientation stage's settings object (core.settings.OrientationSettings:
     method, history_size, magnetic_inclination_deg; ``fused``: the preset its
-    ``fused_preset`` resolves to for a WIMU sensor or not, ``resolve_fused_preset``), or
+    ``fused_preset`` resolves to for a WIMU sensor or not, ``resolve_fused_preset``, and the
+    accelerometer's range ``accel_range_g`` when given, core.saturation), or
     a method name (one of METHODS; history_size and the inclination given or their
     declared defaults; ``fused`` takes its own default preset unless ``preset`` is given).
     Extra keywords: ``fused`` takes ``sample_time``, ``gyro_sampling``, ``preset`` and VQF
@@ -873,6 +874,8 @@ def make_method(settings, history_size: Optional[int] = None, magnetic_inclinati
         magnetic_inclination_deg = settings.magnetic_inclination_deg
         if name == 'fused':
             kw['preset'] = resolve_fused_preset(kw.get('preset', settings.fused_preset), wimu_sensor)
+            if settings.accel_range_g > 0 and 'accel_limits' not in kw:
+                kw['accel_limits'] = range_limits(settings.accel_range_g)
     return ORIENTATION_METHODS.entry(name).make(history_size, magnetic_inclination_deg, **kw)
 
 

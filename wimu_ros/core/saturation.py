@@ -40,6 +40,15 @@ REPEATS = 3
 shocks at the same value): one or two equal readings can be a smooth peak's top."""
 MAX_SPANS = 8
 """Shocks named in the warning (the rest counted)."""
+KNOWN_RANGE_MARGIN = 0.02
+"""A reading within this fraction of a range given in g is at it: a converter may stop a little short
+of its nominal full scale (0x7FE0 of 0x7FFF), a driver's offset correction moves the stop."""
+
+
+def range_limits(range_g: float) -> tuple[np.ndarray, np.ndarray]:
+    """``SaturationDetector`` limits (lo, hi) m/s^2 per axis of a range of +-range_g g."""
+    top = float(range_g) * G * (1.0 - KNOWN_RANGE_MARGIN)
+    return np.full(3, -top), np.full(3, top)
 
 
 class SaturationDetector:
@@ -139,7 +148,9 @@ class SaturationDetector:
         """The levels taken for the range, e.g. 'x +39.23, z -39.23 m/s^2 (4.00 g)'."""
         parts = [f"{'xyz'[k // 2]} {'-' if k % 2 else '+'}{v:.2f}" for k, v in sorted(self.found.items())]
         if not parts:
-            return 'its known range'
+            if self.limits is None:
+                return 'no range'
+            return f'the range given, +-{self.limits[1].max() / G / (1.0 - KNOWN_RANGE_MARGIN):g} g'
         top = max(self.found.values()) / G
         return ', '.join(parts) + f' m/s^2 (up to {top:.2f} g)'
 

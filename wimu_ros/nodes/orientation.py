@@ -69,7 +69,7 @@ COV_NOT_PROVIDED_T = tuple(COV_NOT_PROVIDED.tolist())
 PARAMS = [
     DriverSettings.declaration('sensors'),
     *OrientationSettings.params('prefixes', 'method', 'calibration', 'history_size', 'magnetic_inclination_deg',
-                                'rate_hz', 'fused_preset'),
+                                'rate_hz', 'fused_preset', 'accel_range_g'),
     *ConstraintSettings.params(),
     OrientationSettings.declaration('publish_rpy'),
     *JointSettings.params('shoulder_sensor', 'elbow_sensor', 'trunk_sensor'),
