@@ -312,3 +312,41 @@ def test_a_scratch_bag_left_by_an_exception_is_not_synced(tmp_path, monkeypatch)
         process(tmp_path / 'src', tmp_path / 'out', ProcessOptions(), Interrupted())
     assert synced == [] and sorted(p.name for p in tmp_path.iterdir()) == ['scratch_fail', 'scratch_ok', 'src',
                                                                            'unsynced_fail']
+
+
+def test_scratch_connection_writes_rows_in_transactions_and_refuses_sql_it_does_not_know(tmp_path, monkeypatch):
+    """``_ApswConnection`` (the scratch bags' SQLite, apsw: no implicit transactions of its own):
+    every row change goes into a transaction that sqlite3's rule opens (apsw's commit hook
+    counts the commits: 300 messages written one by one, 99 in bulk and a block make no commit
+    until the flush, one then, none in autocommit), nothing is pending after it, rosbags'
+    ``PRAGMA optimize`` is left out (no sqlite_stat tables), and a statement it does not know
+    (a rosbags that wrote other SQL) raises ``SqlNotKnown`` naming it instead of running
+    outside a transaction."""
+    msgs = _messages()
+    commits = []
+    with wr.BagWriter(tmp_path / 'bag', durable=False, scratch=True) as w:
+        conn = w._writer.storage.conn
+        assert type(conn) is wr._ApswConnection
+        conn._db.set_commit_hook(lambda: commits.append(conn._db.getautocommit()) or False)
+        for m in msgs[:300]:
+            w.write_raw(*m)
+        assert commits == [] and not conn._db.getautocommit()  # all in the one transaction opened
+        w.write_many(msgs[300:399])
+        lay = cf.joint_state_layout(['a', 'b'])
+        w.write_block('/wimu/block', wr.JOINT_STATE, STAMPS[:10], cf.encode_buffer(
+            lay, 10, {**cf.stamp_fields(np.array(STAMPS[:10])), 'position': np.zeros((10, 2))}), lay.size)
+        assert commits == []
+        w.flush()
+        assert len(commits) == 1 and conn._db.getautocommit()
+        for sql in ('UPDATE messages SET timestamp = 0', 'CREATE TABLE x(a)', 'VACUUM', 'PRAGMA wal_checkpoint',
+                    'WITH t AS (SELECT 1) INSERT INTO messages SELECT 1, 1, 1, x\'\' FROM t', '  '):
+            with pytest.raises(wr.SqlNotKnown, match='not one the bag writer knows'):
+                conn.execute(sql)
+        with pytest.raises(wr.SqlNotKnown, match='only row changes'):
+            conn.executemany('SELECT ?', [(1,)])
+        assert conn.execute('PRAGMA optimize').fetchall() == []
+        # rosbags' close (metadata row, commit, PRAGMA optimize) through it: one commit more
+    assert len(commits) == 2
+    with sqlite3.connect(next((tmp_path / 'bag').glob('*.db3'))) as db:
+        assert db.execute('SELECT count(*) FROM messages').fetchone() == (300 + 99 + 10,)
+        assert not db.execute("SELECT name FROM sqlite_master WHERE name LIKE 'sqlite_stat%'").fetchall()

@@ -11,7 +11,6 @@ needs rclpy.
 from __future__ import annotations
 
 import os
-import re
 import shutil
 import sqlite3
 import struct
@@ -60,44 +59,70 @@ class _UnsyncedSqlite3Writer(Sqlite3Writer):
     SQLITE_SCHEMA = 'PRAGMA synchronous=OFF;\n' + Sqlite3Writer.SQLITE_SCHEMA
 
 
+class SqlNotKnown(RuntimeError):
+    """A statement ``_ApswConnection`` does not know how to run (a rosbags version that writes
+    other SQL): refused, never run outside a transaction unnoticed."""
+
+
 class _ApswConnection:
     """What rosbags' SQLite writer and ``BagWriter`` call of a ``sqlite3.Connection`` (and of
     its cursor: ``cursor()`` is the connection itself), over an apsw connection: apsw links a
     newer SQLite than Python's ``sqlite3`` on this platform, whose bulk inserts into a bag
     with the ``timestamp_idx`` index take less CPU (``write_blocks``: 0.44-0.47 s instead of
-    0.53 s for the 360,000 output rows of an hour's 2-sensor 20 Hz bag). The ``sqlite3``
-    module's transactions (its default ``isolation_level``): a statement that changes rows
-    opens one when none is open, ``commit`` ends it, other statements run as they are. For
-    the scratch bags of ``wimu process`` only (``BagWriter(scratch=True)``). rosbags' last
-    statement, ``PRAGMA optimize``, is left out: the newer SQLite runs ANALYZE there (tables
-    ``sqlite_stat1`` and ``sqlite_stat4`` in the bag, a schema other than rosbags' own, which
-    ``copy_sqlite`` of that bag would then refuse to copy whole), the older one did not."""
+    0.53 s for the 360,000 output rows of an hour's 2-sensor 20 Hz bag). For the scratch bags
+    of ``wimu process`` only (``BagWriter(scratch=True)``).
 
-    _CHANGES = re.compile(r'\s*(INSERT|UPDATE|DELETE|REPLACE)\b', re.IGNORECASE)
+    The ``sqlite3`` module's transactions (its default ``isolation_level``), for the statements
+    rosbags and ``BagWriter`` send, each known by its first word (``KINDS``): one that changes
+    rows (INSERT, DELETE) opens a transaction when none is open, ``commit`` ends it; reads and
+    the pragmas run as they are; ATTACH / DETACH need none open. rosbags' last statement,
+    ``PRAGMA optimize``, is left out: the newer SQLite runs ANALYZE there (tables
+    ``sqlite_stat1`` and ``sqlite_stat4`` in the bag, a schema other than rosbags' own, which
+    ``copy_sqlite`` of that bag would then refuse to copy whole), the older one did not. Any
+    other statement raises ``SqlNotKnown`` (test_bag_bulk: the commits counted by apsw's hook)."""
+
+    KINDS = {'INSERT': 'change', 'DELETE': 'change', 'SELECT': 'read', 'ATTACH': 'read', 'DETACH': 'read',
+             'PRAGMA': 'pragma'}
+    """First word -> what the statement is: ``change`` (in a transaction), ``read`` (as it is)."""
+    PRAGMAS = {'synchronous': 'read', 'journal_mode': 'read', 'table_info': 'read', 'encoding': 'read',
+               'optimize': 'skip'}
+    """``PRAGMA`` name -> ``read`` (run as it is) or ``skip`` (left out)."""
 
     def __init__(self, path: str | Path) -> None:
         self._db = apsw.Connection(str(path), flags=apsw.SQLITE_OPEN_READWRITE | apsw.SQLITE_OPEN_CREATE
                                    | apsw.SQLITE_OPEN_URI)
 
-    def _begin(self, sql: str) -> None:
-        if self._db.getautocommit() and self._CHANGES.match(sql):
-            self._db.execute('BEGIN')
+    def _kind(self, sql: str) -> str:
+        """``change``, ``read`` or ``skip``; SqlNotKnown for anything else."""
+        words = sql.split(None, 2)
+        kind = self.KINDS.get(words[0].upper(), '') if words else ''
+        if kind == 'pragma':
+            kind = self.PRAGMAS.get(words[1].split('=', 1)[0].split('(', 1)[0].lower(), '') if len(words) > 1 else ''
+        if not kind:
+            raise SqlNotKnown(f'SQLite statement {" ".join(sql.split())[:80]!r}: not one the bag writer knows '
+                              '(bag.writer._ApswConnection.KINDS); a rosbags version writing other SQL?')
+        return kind
 
     def cursor(self) -> _ApswConnection:
         return self
 
     def execute(self, sql: str, params: Sequence[Any] = ()) -> Any:
-        if sql.strip().upper() == 'PRAGMA OPTIMIZE':
+        kind = self._kind(sql)
+        if kind == 'skip':
             return self._db.execute('SELECT 1 WHERE 0')
-        self._begin(sql)
+        if kind == 'change' and self._db.getautocommit():
+            self._db.execute('BEGIN')
         return self._db.execute(sql, params)
 
     def executemany(self, sql: str, rows: Any) -> Any:
-        self._begin(sql)
+        if self._kind(sql) != 'change':
+            raise SqlNotKnown(f'SQLite executemany of {" ".join(sql.split())[:80]!r}: only row changes')
+        if self._db.getautocommit():
+            self._db.execute('BEGIN')
         return self._db.executemany(sql, rows)
 
     def executescript(self, script: str) -> Any:
-        self.commit()  # as sqlite3's: the open transaction first, then the script as it is
+        self.commit()  # as sqlite3's: the open transaction first, then the script as it is (rosbags' schema)
         return self._db.execute(script)
 
     def commit(self) -> None:
