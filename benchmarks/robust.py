@@ -37,6 +37,7 @@ a sample within 1.5 periods. ``--live NAME``: the case also through the live ori
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import os
@@ -187,6 +188,13 @@ class Recording:
     rates: list
 
 
+@functools.lru_cache(maxsize=1)
+def _segments(c: cb.Condition, seed: int) -> tuple:
+    """constraint.py's motion, the last one kept: the 30-minute cells that differ only in a clock
+    share it (making it is most of their time)."""
+    return cb._segments(c, seed)
+
+
 def make(case: Case, seed: int) -> Recording:
     c = replace(case.base, chain3=False, gyro_bias_deg=case.base.gyro_bias_deg if case.gyro_bias_deg is None
                 else case.gyro_bias_deg)
@@ -195,7 +203,8 @@ def make(case: Case, seed: int) -> Recording:
     # the motion time stands still in the rests: the fine motion is made for its span only
     tt_fine = np.arange(int(duration * cb.FINE_HZ)) / cb.FINE_HZ
     mot = np.concatenate([[0.0], np.cumsum(_gate(tt_fine, spans)[:-1]) / cb.FINE_HZ])
-    tf, segs, joints = cb._segments(replace(c, duration=max(mot[-1], 20.0) + 1.0), seed)
+    tf, segs, joints = _segments(replace(c, duration=max(mot[-1], 20.0) + 1.0), seed)
+    segs, joints = list(segs), list(joints)  # the cached lists stay as made
     kinds = ['hinge']
     if case.elbow_c:
         ch2 = sc.make_chain('elbow', duration=tf[-1] + 1e-3, rate_hz=cb.FINE_HZ, seed=seed + 70)
@@ -336,10 +345,23 @@ def true_times(rec: Recording, k: int, stamps: np.ndarray) -> np.ndarray:
     """The true time of each output of sensor k (NaN: none found). Its stamp is the header stamp
     moved by a shift (0 when unmoved; ``wimu process``: onto the receive clock, followed batch by
     batch; live: onto the node's receive clock): the outputs are walked in order, each matched to
-    the header stamp nearest to it minus the last match's shift, within 0.4 sample periods."""
+    the header stamp nearest to it minus the last match's shift, within 0.4 sample periods. As many
+    outputs as samples, and the walk not one output per sample: the i-th output (in the bag's
+    order, which is the input's) is the i-th sample. A followed drift moves the stamps by a new
+    shift at each of ``wimu process``'s batches, so a step of more than 0.4 periods (200 ppm
+    over a 20 s batch at 100 Hz: 4 ms; 3000 ppm: back by 0.1 s) left the walk unmatched or
+    matched to a neighbour."""
     hs, first = np.unique(rec.header_ns[k], return_index=True)
     tt = rec.true_t[k][first]
-    half = 0.4e9 / rec.rates[k]
+    out = _walk(hs, tt, stamps, 0.4e9 / rec.rates[k])
+    if len(stamps) == len(hs) and (np.isnan(out).any() or len(np.unique(out)) < len(out)):
+        return tt.copy()
+    return out
+
+
+def _walk(hs: np.ndarray, tt: np.ndarray, stamps: np.ndarray, half: float) -> np.ndarray:
+    """``true_times``' walk: each output matched to the header stamp nearest to it minus the last
+    match's shift, within ``half`` ns (NaN: none)."""
     out = np.full(len(stamps), np.nan)
     if not len(stamps):
         return out
@@ -557,16 +579,22 @@ OTHER_LABS = (
 given, magfree, the causal ``wimu process``) unless its row says otherwise."""
 
 
-def lab_cell(case: Case, seed: int, work: Path, checkouts: dict) -> dict:
+def lab_cell(case: Case, seed: int, work: Path, checkouts: dict, say=None) -> dict:
     """One cell: the bag written once, then ``wimu process`` of each checkout (name -> repository),
-    each run by benchmarks/memory.py's launcher (its CPU seconds and peak RSS its own)."""
+    each run by benchmarks/memory.py's launcher (its CPU seconds and peak RSS its own); ``say``:
+    a line after each step (long recordings)."""
+    import time
     import memory
+    say = say or (lambda text: None)
+    t0 = time.monotonic()
     rec = make(case, seed)
     src = work / 'in.bag'
     write_bag(src, case, rec)
+    say(f'    made and written in {time.monotonic() - t0:.0f} s')
     out = {}
     for name, repo in checkouts.items():
         dst = work / f'out_{name}.bag'
+        t0 = time.monotonic()
         run = memory.measured_run(command(case, rec, src, dst, False), dict(os.environ, PYTHONPATH=str(repo)),
                                   cwd=repo, tail_chars=1_000_000)
         rc, err = run['returncode'], run['stderr']
@@ -576,8 +604,10 @@ def lab_cell(case: Case, seed: int, work: Path, checkouts: dict) -> dict:
         if rc:
             got.update(rmse=float('nan'), said=(err.strip().splitlines() or [''])[-1][:300])
         else:
+            t1 = time.monotonic()
             e, info = score_ours(rec, dst)
             got.update(rmse=e[0], info=info)
+            say(f'    {name}: wimu process {t1 - t0:.0f} s, scored in {time.monotonic() - t1:.0f} s')
         out[name] = got
     return out
 
@@ -614,7 +644,8 @@ def other_labs(small: bool = False, rows: Optional[str] = None, before: Optional
                 progress(f'[{done}/{total}] {r.label[:60]}: {case.name}, seed {seed}, {case.base.duration:g} s ...')
                 t0 = time.monotonic()
                 with tempfile.TemporaryDirectory(prefix='wimu-other-labs-') as tmp:
-                    cell = lab_cell(case, seed, Path(tmp), checkouts)
+                    cell = lab_cell(case, seed, Path(tmp), checkouts,
+                                    progress if case.base.duration > 300 else None)
                 cells.append(cell)
                 progress('    ' + '; '.join(f'{k}: {"exit %d" % c["exit"] if c["exit"] else "%.2f deg" % c["rmse"]}'
                                             f' ({c["cpu_s"]:.1f} s CPU, {c["peak_rss_mib"]:.0f} MiB)'
