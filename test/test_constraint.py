@@ -782,7 +782,7 @@ def test_bulk_push_equals_the_push_loop(data):
     """``OfflineConstraints`` (``wimu process``) in bulk (``ChainCorrector.push_ordered``) gives
     what ``push`` row by row (the live node's calls) gives, bit for bit: every batch released,
     the diagnostics, the notes and the joints' state; over random batches and their order, a
-    sensor starting late, gaps, a repeated stamp, rows without a gyro, hinge and elbow chains of
+    sensor starting late, gaps, the parent at half the rate, a child on stamps of its own, a repeated stamp, rows without a gyro, hinge and elbow chains of
     two and three, small queues, a start hold, estimated axes and combined mode."""
     kind = data.draw(st.sampled_from(['hinge', 'elbow']))
     base = _bulk_case(kind, data.draw(st.integers(0, 1)))
@@ -800,7 +800,11 @@ def test_bulk_push_equals_the_push_loop(data):
         if data.draw(st.booleans()):
             g0 = data.draw(st.integers(0, n - 1))
             keep[g0:g0 + data.draw(st.integers(1, 200))] = False  # a gap
+        if p == '/a' and data.draw(st.integers(0, 2)) == 0:
+            keep[1::2] = False  # the parent at half the rate
         r = {k: np.array(v[keep]) for k, v in base[p].items()}
+        if p != '/a' and data.draw(st.integers(0, 2)) == 0:  # stamps of its own (the parent's slerped to them)
+            r['stamp'] = r['stamp'] + data.draw(st.integers(1, 39)) * 1_000_000
         if data.draw(st.integers(0, 4)) == 0 and len(r['stamp']) > 2:
             k = data.draw(st.integers(1, len(r['stamp']) - 1))
             r['stamp'][k] = r['stamp'][k - 1]  # a repeated stamp

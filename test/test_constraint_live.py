@@ -68,7 +68,7 @@ def record_and_play(rec_path: Path, src: Path, topics: list[str], rate: str, env
     return rec
 
 
-@pytest.mark.parametrize('case', ['nominal', 'hold', 'estimated_axes'])
+@pytest.mark.parametrize('case', ['nominal', 'hold', 'estimated_axes', 'unaligned'])
 def test_live_elbow_constraint_equals_offline(tmp_path, ros_env, case):
     """An elbow chain 16 s at 100 Hz (forearm field turned by up to 50 deg) played into
     the orientation node (``constraint: elbow``) and the joint_angles node, recorded;
@@ -80,13 +80,16 @@ def test_live_elbow_constraint_equals_offline(tmp_path, ros_env, case):
     ``estimated_axes``: 30 s, the axes omitted: estimated from the first 20 s on the node's
     worker thread, in effect 2 s of stamps later in both; ``wimu process`` then holds the
     start until the axes and the heading are known (its default with axes to estimate), the
-    node with ``constraint_hold`` the same."""
+    node with ``constraint_hold`` the same. ``unaligned``: the forearm's stamps 4 ms after the
+    upper arm's (stamps of its own): each pair takes the upper arm slerped to the forearm's
+    stamp, live as offline (the orientation node alone)."""
     hold = case == 'hold'
     duration = 30.0 if case == 'estimated_axes' else 16.0
     ch = sc.make_chain('elbow', duration=duration, seed=11, disturb=math.radians(50.0),
                        still=(0.0, 3.0) if hold else None)
     src = tmp_path / 'in.bag'
-    write_chain_bag(src, ch, prefixes=(UA, FA))
+    unaligned = case == 'unaligned'
+    write_chain_bag(src, ch, prefixes=(UA, FA), shift_ns=(0, 4_000_000 if unaligned else 0))
     rec_path = tmp_path / 'live.bag'
     extra = (['constraint_hold:=60.0'] if hold else [f'constraint_hold:={ESTIMATED_AXES_HOLD}']
              if case == 'estimated_axes' else [])  # (wimu process's default hold with axes to estimate)
@@ -96,14 +99,18 @@ def test_live_elbow_constraint_equals_offline(tmp_path, ros_env, case):
     nodes = [start(['wimu_ros.nodes.orientation', '--ros-args', *sum((['-p', a] for a in NODE_PARAMS
                                                                       + elbow + extra), [])],
                    ros_env),
-             start(['wimu_ros.nodes.joint_angles', '--ros-args', *sum((['-p', a] for a in joint), [])], ros_env)]
+             # (unaligned: no joint instants, the two sensors' stamps never meet within max_skew)
+             *([] if unaligned else [start(['wimu_ros.nodes.joint_angles', '--ros-args',
+                                            *sum((['-p', a] for a in joint), [])], ros_env)])]
     rec = None
     try:
-        rec = record_and_play(rec_path, src, ['/wimu/*/imu/data', '/arm/joint_states', '/diagnostics'], '2', ros_env)
+        rec = record_and_play(rec_path, src, ['/wimu/*/imu/data', '/diagnostics']
+                              + ([] if unaligned else ['/arm/joint_states']), '2', ros_env)
         # every output the asserts below need, then nothing more (a loaded machine works
         # through a backlog after the play ended; diagnostics go on at 1 Hz meanwhile)
         least = len(ch.t) - 5
-        wait_recorded(rec_path, {f'{UA}/imu/data': least, f'{FA}/imu/data': least, '/arm/joint_states': least},
+        wait_recorded(rec_path, {f'{UA}/imu/data': least, f'{FA}/imu/data': least,
+                                 **({} if unaligned else {'/arm/joint_states': least})},
                       quiet=5.0, alive=lambda: rec.poll() is None)   # (2 s: one stall ended it early)
         # the orientation node stopped: it sends what it still held (the last samples the other
         # sensor had not passed), so every sample of the bag reaches the recorder
@@ -121,7 +128,8 @@ def test_live_elbow_constraint_equals_offline(tmp_path, ros_env, case):
     report = process(src, offline, ProcessOptions(method='fused', fused_preset='default', rate_hz=100.0,
                                                   max_skew=0.001, constraints=[spec],
                                                   reference_window=(0.5, 2.5) if hold else (0.0, 0.0)))
-    assert (case != 'nominal') == any('start hold' in n and 'established' in n for n in report.notes), report.notes
+    assert (case in ('hold', 'estimated_axes')) == any('start hold' in n and 'established' in n
+                                                       for n in report.notes), report.notes
     assert hold == any(n.startswith('mounting upper_arm') for n in report.notes), report.notes
     n = len(ch.t)
     for prefix in (UA, FA):
@@ -132,8 +140,10 @@ def test_live_elbow_constraint_equals_offline(tmp_path, ros_env, case):
         assert len(so) == n and len(sl) == n and np.array_equal(sl, so)
         np.testing.assert_allclose(ql, qo, atol=1e-9, rtol=0)
     live, est = joint_series(rec_path), joint_series(offline)
+    assert unaligned == (not est) == (not live)
     # (the joint_angles node may hold back its last instants: it is stopped without a flush)
-    assert len(live) >= n - 5 and set(live) <= set(est) and sorted(est)[:len(live)] == sorted(live)
+    assert len(live) >= n - 5 or unaligned
+    assert set(live) <= set(est) and sorted(est)[:len(live)] == sorted(live)
     for t in live:
         np.testing.assert_allclose(live[t], est[t], atol=1e-9, rtol=0)
     # the forearm is right in the upper arm's heading frame (the truth)

@@ -17,12 +17,14 @@ T0 = 1_000_000_000_000  # ns: the recording starts at 1000 s
 PA, PB = '/lab/thigh', '/lab/shank'
 
 
-def write_chain_bag(path: Path, ch: sc.TwoSegmentData, prefixes=(PA, PB), gyro=(True, True), mag=True) -> None:
+def write_chain_bag(path: Path, ch: sc.TwoSegmentData, prefixes=(PA, PB), gyro=(True, True), mag=True,
+                    shift_ns=(0, 0)) -> None:
+    """``shift_ns``: each sensor's stamps moved by this (stamps of its own)."""
     with wr.BagWriter(path) as bag:
         for k, t in enumerate(ch.t):
-            stamp = T0 + int(round(t * 1e9))
-            for p, g, a, m, has_g in zip(prefixes, (ch.gyr_a, ch.gyr_b), (ch.acc_a, ch.acc_b),
-                                         (ch.mag_a, ch.mag_b), gyro):
+            for p, g, a, m, has_g, sh in zip(prefixes, (ch.gyr_a, ch.gyr_b), (ch.acc_a, ch.acc_b),
+                                             (ch.mag_a, ch.mag_b), gyro, shift_ns):
+                stamp = T0 + int(round(t * 1e9)) + sh
                 frame = p.rsplit('/', 1)[-1]
                 if mag:
                     bag.write(f'{p}/imu/mag', wr.MAG, stamp, wr.mag_msg(stamp, frame, m[k]))

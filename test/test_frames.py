@@ -4,7 +4,7 @@ import math
 import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
-from scipy.spatial.transform import Rotation
+from scipy.spatial.transform import Rotation, Slerp
 
 from wimu_ros.core import frames
 
@@ -116,6 +116,25 @@ def test_quaternion_rows_are_the_scalar_helpers_row_by_row():
     one = frames.turn_z_rows(q, 0.3)  # one angle for every row
     assert one.tolist() == [list(frames.turn_z(a, 0.3)) for a in q.tolist()]
     assert frames.turn_z((0.0, 0.0, 0.0, 1.0), np.pi / 2) == pytest.approx((0.0, 0.0, np.sqrt(0.5), np.sqrt(0.5)))
+
+
+def test_slerp_rows_is_slerp_row_by_row_and_scipys():
+    """frames.slerp_rows gives slerp's numbers row by row, bit for bit (the constraint's bulk form
+    pairs a child with its parent slerped to its stamp as its push loop does), scipy's Slerp to
+    1e-12 rad whatever the sign of q1, q0 and q1 themselves at 0 and 1, unit norm."""
+    rng = np.random.default_rng(5)
+    q0 = Rotation.random(500, random_state=9).as_quat()
+    step = np.concatenate([rng.normal(size=(490, 3)) * 0.3, rng.normal(size=(10, 3)) * 1e-13])  # (and tiny arcs)
+    q1 = (Rotation.from_quat(q0) * Rotation.from_rotvec(step)).as_quat() * rng.choice([-1.0, 1.0], (500, 1))
+    f = rng.uniform(0.0, 1.0, 500)
+    got = frames.slerp_rows(q0, q1, f)
+    assert got.tolist() == [list(frames.slerp(a, b, c)) for a, b, c in zip(q0.tolist(), q1.tolist(), f.tolist())]
+    want = np.array([Slerp([0.0, 1.0], Rotation.from_quat([a, b]))(c).as_quat() for a, b, c in zip(q0, q1, f)])
+    assert (Rotation.from_quat(got).inv() * Rotation.from_quat(want)).magnitude().max() < 1e-12
+    assert np.allclose(np.linalg.norm(got, axis=1), 1.0, atol=1e-12)
+    for end, ref in ((0.0, q0), (1.0, q1)):
+        e = frames.slerp_rows(q0, q1, np.full(500, end))
+        assert (Rotation.from_quat(e).inv() * Rotation.from_quat(ref)).magnitude().max() < 1e-12
 
 
 def test_one_wrap_to_minus_pi_exclusive_pi_inclusive():

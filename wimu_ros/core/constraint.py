@@ -50,8 +50,8 @@ Streaming (``JointEstimator``, ``ChainCorrector``; the live orientation node
 and ``wimu process`` run this same code, the node sample by sample, ``wimu
 process`` in bulk where that is the same (``ChainCorrector.push_ordered``: the
 joints' ``add`` only at the pairs they take, the other samples turned in
-arrays), so live equals offline): pairs (child sample, newest parent sample) are kept at
-``data_rate`` over the last ``window`` s (hinge: ``hinge_window``); every ``period`` s of child stamps
+arrays), so live equals offline): pairs (child sample, the parent's orientation at the child's
+stamp) are kept at ``data_rate`` over the last ``window`` s (hinge: ``hinge_window``); every ``period`` s of child stamps
 a window estimate (taken as the offset at the window's centre) joins the good
 estimates of the last ``fit_span`` s; a straight line fitted to them
 (weighted by confidence) gives the offset and its drift rate (at most
@@ -60,7 +60,15 @@ up the half window of lag; each estimate may move the published offset by at
 most ``max_rate`` * ``period`` after the first ``startup`` ones. ``ChainCorrector`` merges the sensors of one or more joints
 (chains /A:/B, /B:/C) by stamp and releases every sample once all sensors of
 the chain have passed its stamp, with the child orientations in the root's
-heading frame (offsets add along the chain).
+heading frame (offsets add along the chain). The parent's orientation at a child's stamp
+(sensors at rates or on clocks of their own) is slerped between the parent's samples on
+both sides (``ChainCorrector._parent_at``): the release waits for them anyway (a sample goes
+out once every sensor has passed its stamp), so nothing waits longer. A parent that stops:
+after ``max_queue`` samples of the others they go out anyway, the child paired with the
+parent's newest sample for at most ``pairing.MAX_GAP`` s, said once (``stop_lines``). Paired
+with the newest sample instead, up to a parent period old, a 25 Hz hinge turning at 60 deg/s
+with the child half a period after its parent was 1.63 deg RMSE against 0.56 with the
+stamps aligned; now 0.56 (test_constraint_rates).
 
 Combined mode (``mode='combined'``): the root is published in its 9D (north)
 frame; a joint uses the magnetometers (VQF's heading offsets of both sensors)
@@ -87,14 +95,15 @@ import dataclasses
 import math
 from bisect import bisect_left
 from collections import deque
-from itertools import chain
+from itertools import chain, islice
 from operator import itemgetter
 from dataclasses import dataclass, field
 from typing import Any, Callable, NamedTuple, Optional, Sequence
 
 import numpy as np
 
-from .frames import rotate, rotate_rows, turn_z, turn_z_rows, wrap_angle, wrap_pi  # noqa: F401 (the names of this module too)
+from .frames import (rotate, rotate_rows, slerp, slerp_rows, turn_z, turn_z_rows, wrap_angle,  # noqa: F401
+                     wrap_pi)  # (the names of this module too)
 from .pairing import MAX_GAP
 from .rate import estimate_rate
 from .types import normalize_prefix
@@ -657,8 +666,8 @@ _AXES = itemgetter(1, 2)
 class JointEstimator:
     """The heading offset of one joint's child in its parent's 6D frame, streaming.
 
-    ``add(t, q_a, q_b, ...)`` takes one pair (child sample at stamp t, newest parent
-    sample); ``delta`` is the filtered offset after it. Axes None: collected for
+    ``add(t, q_a, q_b, ...)`` takes one pair (child sample at stamp t, the parent's 6D
+    orientation at t: ``ChainCorrector._parent_at``); ``delta`` is the filtered offset after it. Axes None: collected for
     ``axis_time`` s and estimated with ``core.joint_axes`` (then fixed), on ``executor``
     when one is given, in effect ``axis_delay`` s (stamps) later either way."""
 
@@ -1181,6 +1190,13 @@ class ChainCorrector:
         """the live node has logged ``hold_note``."""
         self.axes_news: list[JointEstimator] = []
         """joints whose axes were refused for a span or estimated since ``axes_lines`` last ran."""
+        self.stops: dict[str, tuple[float, float]] = {}
+        """child -> (its parent's last stamp, the child's stamp) where a child was first paired
+        with its parent's newest sample because no later one came (the parent stopped; said once)."""
+        self.stop_news: list[str] = []
+        """children of ``stops`` the live node has not said yet (``stop_lines``)."""
+        self._final = False
+        """``flush`` is releasing (the end: a child after its parent's last sample is no news)."""
 
     def root_of(self, p: str) -> str:
         while p in self.parent:
@@ -1224,7 +1240,11 @@ class ChainCorrector:
     def flush(self) -> list[Released]:
         """Everything still queued (end of a recording)."""
         qs = [q[-1][0] for q in self.queues.values() if q]
-        out = self._release(max(qs)) if qs else []
+        self._final = True
+        try:
+            out = self._release(max(qs)) if qs else []
+        finally:
+            self._final = False
         if self.holding:
             out = self._hold(end=True)
         for j in self.joints.values():
@@ -1238,9 +1258,9 @@ class ChainCorrector:
                 events.append(q.popleft())
         events.sort(key=lambda e: (e[0], e[1]))
         if not self.holding:
-            return [self._one(e) for e in events]
-        for e in events:
-            r = self._one(e)
+            return [self._one(e, events, k) for k, e in enumerate(events)]
+        for k, e in enumerate(events):
+            r = self._one(e, events, k)
             if self._first_stamp is None:
                 self._first_stamp = r.stamp
             # the 6D orientation and the root's part of the offset of this sample, to turn it again
@@ -1293,7 +1313,43 @@ class ChainCorrector:
                 start = max(start, min(moved, self._first_stamp + REST_HOLD))
         return start
 
-    def _one(self, e: tuple) -> Released:
+    def _next_of(self, a: str, events: list, k: int) -> Optional[tuple]:
+        """Sensor a's next sample after ``events[k]`` in release order: later in ``events`` (this
+        release), else the first still queued (None: none has come)."""
+        rank = self.rank[a]
+        for e in islice(events, k + 1, None):
+            if e[1] == rank:
+                return e
+        q = self.queues[a]
+        return q[0] if q else None
+
+    def _parent_at(self, p: str, t: float, par: SensorLatest, events: list, k: int,
+                   want_raw: bool) -> tuple[Sequence[float], Optional[tuple]]:
+        """The 6D orientation and (with ``want_raw``: the axis data's) (gyro, accel) of child p's
+        parent at p's stamp t: slerped (the rates linearly) between its newest sample ``par``
+        (stamp ``seen``) and the next one ``nxt`` where these bracket t at most ``MAX_GAP`` s
+        apart (sensors at rates or on clocks of their own); its own sample where one has the
+        stamp t; else the newest (a parent that stopped: said once, ``stops``; a gap, the end).
+        The magnetometer parts stay the newest's. ``events[k]``: p's sample (``_next_of``)."""
+        a = self.parent[p]
+        t0 = self.seen[a]
+        if t <= t0:  # (the parent's own sample at t: stamps alike)
+            return par.q6, par.raw
+        nxt = self._next_of(a, events, k)
+        if nxt is None or not nxt[6] or t > nxt[0] or nxt[0] - t0 > MAX_GAP:
+            if nxt is None and not self._final and p not in self.stops:
+                self.stops[p] = (t0, t)
+                self.stop_news.append(p)
+            return par.q6, par.raw
+        if t == nxt[0]:
+            return nxt[2], par.raw if nxt[8] is None else nxt[8]
+        f = (t - t0) / (nxt[0] - t0)
+        raw = par.raw if not want_raw or nxt[8] is None else tuple(
+            [u + f * (v - u) for u, v in zip(x, y)] for x, y in zip(par.raw, nxt[8]))
+        return slerp(par.q6, nxt[2], f), raw
+
+    def _one(self, e: tuple, events: Sequence[tuple] = (), k: int = 0) -> Released:
+        """One sample through the chain, ``events[k]`` of a release in release order."""
         stamp, _, q6, q9, vd, mag, ok, payload, raw = e
         p = self.prefixes[e[1]]
         self.last_stamp = self._now = stamp
@@ -1317,15 +1373,17 @@ class ChainCorrector:
             return Released(p, stamp, q9 if self.mode == 'combined' else q6, False, payload)
         par = self.latest[self.parent[p]]
         if par is not None and stamp - self.seen[self.parent[p]] <= MAX_GAP:  # no pair with a parent gone
+            want_raw = raw is not None and par.raw is not None and not self.joints[p].has_axes
+            q_a, raw_a = self._parent_at(p, stamp, par, events, k, want_raw)
             ok = (loose and par.loose) if self.joints[p].spec.kind == 'ball' else (clean and par.clean)
             md = wrap(vd - par.mag_delta) if (ok and self._fields_agree(check.last, par.field)) else None
             j = self.joints[p]
-            rw = None if raw is None or par.raw is None or j.has_axes else AxisRow(  # (only while collecting)
-                stamp, par.raw[0], raw[0], par.raw[1], raw[1], par.q6, q6,
+            rw = None if not want_raw else AxisRow(  # (only while collecting)
+                stamp, raw_a[0], raw[0], raw_a[1], raw[1], q_a, q6,
                 # both fields where clean and alike (a still parent's axis choice, ``_still_parent_axes``)
                 None if md is None or par.mag is None or own is None else (par.mag, own))
             n_est, n_ref, had = len(j.estimates), j.refusals.count, j.axis_a is not None
-            j.add(stamp, par.q6, q6, md, rw)
+            j.add(stamp, q_a, q6, md, rw)
             if j.refusals.count != n_ref or (not had and j.axis_a is not None):
                 self.axes_news.append(j)  # (the live node says it: ``axes_lines``)
             if self.log_diagnostics and (len(j.estimates) != n_est or j.refusals.count != n_ref):
@@ -1436,7 +1494,8 @@ class ChainCorrector:
         if n_out == 0:
             return []
         rows = both.take(np.arange(n_out))
-        q6 = rows.column('quat6d')
+        q6_all = both.column('quat6d')  # (the rows queued too: a parent's next sample may be among them)
+        q6 = q6_all[:n_out]
         stamps = rows.stamp
         pos = {r: np.flatnonzero(rows.rank == r) for r in range(len(self.prefixes))}
         # each joint's adds (the pairs it takes) at once, then the window estimates of all joints
@@ -1457,6 +1516,9 @@ class ChainCorrector:
             q_a = q6[ra[np.maximum(par, 0)]] if len(ra) else np.zeros((len(rc), 4))
             if np.any(par < 0):
                 q_a[par < 0] = self.latest[a].q6
+            t0 = np.where(par >= 0, stamps[ra[np.maximum(par, 0)]] if len(ra) else 0.0, self.seen[a])
+            self._parents_at_rows(q_a, stamps[rc], t0, rc, np.flatnonzero(both.rank == self.rank[a]), both.stamp,
+                                  q6_all)
             events += [(int(rc[k]), c, w) for k, w in j._add_bulk(stamps[rc], q_a, q6[rc])]
         events.sort(key=itemgetter(0))
         for at, c, w in events:
@@ -1490,6 +1552,24 @@ class ChainCorrector:
                 p = self.parent[p]
             quat[ix] = turn_z_rows(q6[ix], total + 0.0)
         return rows.blocks(self.prefixes, quat, np.ones(len(rows), bool))
+
+    @staticmethod
+    def _parents_at_rows(q_a: np.ndarray, t: np.ndarray, t0: np.ndarray, rc: np.ndarray, pa: np.ndarray,
+                         st: np.ndarray, q6: np.ndarray) -> None:
+        """``_parent_at`` in bulk: q_a (the parent's newest samples, stamps t0, for the child rows
+        at positions rc of the bulk rows, stamps t) moved onto the children's stamps in place;
+        pa: the parent's positions, st, q6: every row's stamp and 6D quaternion."""
+        nx = np.searchsorted(pa, rc, 'right')  # the parent's next row after each child row
+        has = nx < len(pa)
+        t1 = np.where(has, st[pa[np.minimum(nx, len(pa) - 1)]] if len(pa) else 0.0, np.inf)
+        use = has & (t0 < t) & (t <= t1) & (t1 - t0 <= MAX_GAP)
+        if not np.any(use):
+            return
+        at = use & (t == t1)
+        q_a[at] = q6[pa[nx[at]]]
+        mid = use & ~at
+        if np.any(mid):
+            q_a[mid] = slerp_rows(q_a[mid], q6[pa[nx[mid]]], (t[mid] - t0[mid]) / (t1[mid] - t0[mid]))
 
     def _offsets_at(self, j: JointEstimator, snaps: list, ix: np.ndarray, t: np.ndarray) -> np.ndarray:
         """``j.offset_at(t)`` at rows ``ix`` (positions), from j's state after its last add at or
@@ -1973,7 +2053,28 @@ class OfflineConstraints:
                            'offset; the child kept its own 6D heading')
         if self.corrector.hold_note:
             out.append(f'constraint {self.corrector.hold_note}')
+        out += ['warning: ' + line for line in stop_lines(self.corrector, t0, news=False)]
         return out
+
+
+def stop_lines(corrector: ChainCorrector, origin: Optional[float] = None, news: bool = True) -> list[str]:
+    """What to say of parents that stopped (``ChainCorrector.stops``), once per joint: live
+    (``news``) the ones not said yet, ``wimu process`` all at the end; times in s from
+    ``origin`` (None: the stamps themselves)."""
+    if news:
+        kids, corrector.stop_news = corrector.stop_news, []
+    else:
+        kids = list(corrector.stops)
+
+    def when(t: float) -> str:
+        return f'stamp {t:.3f}' if origin is None else f'{t - origin:.2f} s'
+    out = []
+    for c in kids:
+        a, (t_par, t_child) = corrector.parent[c] or '/', corrector.stops[c]
+        out.append(f'constraint {corrector.joints[c].spec.describe()}: no sample of {a} after {when(t_par)} '
+                   f'while {c or "/"} goes on ({when(t_child)}): {c or "/"} paired with {a}\'s newest sample '
+                   f'instead of its samples on both sides, for at most {MAX_GAP:g} s; the other sensors go on')
+    return out
 
 
 def axes_lines(corrector: ChainCorrector, period: float = AXES_SUMMARY_PERIOD) -> list[tuple[bool, str]]:

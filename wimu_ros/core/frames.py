@@ -304,6 +304,47 @@ def turn_z_wxyz_rows(q: np.ndarray, angle: float) -> np.ndarray:
     return np.stack([w, x, y, z], axis=1)
 
 
+def slerp(q0: Sequence[float], q1: Sequence[float], f: float) -> tuple[float, float, float, float]:
+    """The unit quaternion (x, y, z, w) a fraction f (0..1) of the way from q0 to q1 along the
+    shorter arc (spherical linear interpolation; the sign of q1 does not matter)."""
+    return _slerped(q0, q1, f, _slerp_weights)
+
+
+def slerp_rows(q0: np.ndarray, q1: np.ndarray, f) -> np.ndarray:
+    """``slerp`` on rows: q0, q1 (n, 4), f (n,); the same numbers as ``slerp`` row by row
+    (its operations column-wise, math's atan2 and sin of each row)."""
+    q0, q1 = np.asarray(q0, dtype=float), np.asarray(q1, dtype=float)
+
+    def weights(f, s, c):
+        w = list(map(_slerp_weights, np.broadcast_to(np.asarray(f, dtype=float), (len(q0),)).tolist(),
+                     s.tolist(), c.tolist()))
+        return (np.fromiter((x[0] for x in w), float, len(w)), np.fromiter((x[1] for x in w), float, len(w)))
+    return np.stack(_slerped(q0.T, q1.T, f, weights), axis=1)
+
+
+def _slerp_weights(f: float, s: float, c: float) -> tuple[float, float]:
+    """slerp's weights of q0 and q1 for an arc whose angle has sine s and cosine c (c >= 0)."""
+    if s < 1e-12:  # (the same rotation to the last digits: the straight line)
+        return 1.0 - f, f
+    th = math.atan2(s, c)
+    return math.sin((1.0 - f) * th) / s, math.sin(f * th) / s
+
+
+def _slerped(q0, q1, f, weights) -> tuple:
+    """slerp written once, for numbers or columns: q1 turned to q0's side, the angle between
+    them from its cosine (the dot product) and sine (the part of q1 across q0)."""
+    x0, y0, z0, w0 = q0
+    x1, y1, z1, w1 = q1
+    d = x0 * x1 + y0 * y1 + z0 * z1 + w0 * w1
+    sg = np.copysign(1.0, d) if isinstance(d, np.ndarray) else math.copysign(1.0, d)
+    x1, y1, z1, w1, c = sg * x1, sg * y1, sg * z1, sg * w1, sg * d
+    ex, ey, ez, ew = x1 - c * x0, y1 - c * y0, z1 - c * z0, w1 - c * w0
+    s = ex * ex + ey * ey + ez * ez + ew * ew
+    s = np.sqrt(s) if isinstance(s, np.ndarray) else math.sqrt(s)
+    a, b = weights(f, s, c)
+    return (a * x0 + b * x1, a * y0 + b * y1, a * z0 + b * z1, a * w0 + b * w1)
+
+
 def _turned_z(q, s, c) -> tuple:
     """Rz (x) q for Rz = (0, 0, s, c): the product written once, for numbers or columns."""
     x, y, z, w = q

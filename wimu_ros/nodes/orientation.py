@@ -316,6 +316,9 @@ class SensorTrack:
                     self.log.warning(line)
                 else:
                     self.log.info(line)
+        if self.corrector.stop_news:  # a parent stopped: its children paired with its newest sample (once)
+            for line in core_constraint.stop_lines(self.corrector):
+                self.log.warning(line)
 
     def _note_fallback(self, fallback: bool, no_gyro: bool) -> None:
         """fused that cannot run (no gyroscope in the samples) says so once, and again when it can."""
