@@ -76,8 +76,8 @@ wimu_orientation:
     #            gyros with a larger bias, learned at rest (hold still at the start)
     fused_preset: auto
     # the accelerometers' range per axis (g) when known (fused): a reading within 2 % of it
-    # counts as clipped from the first and is not used for the tilt; 0: unknown, a clip is
-    # found as an axis reading the same extreme beyond 1.5 g three times
+    # counts as clipped from the first and is not used for the tilt (only such readings);
+    # 0: unknown, a clip is found as an axis reading the same extreme beyond 1.5 g three times
     accel_range_g: 0.0
     # SI calibration files or folders for the topics read (domain: si, from
     # `wimu calibrate --method ellipsoid --from-bag BAG --prefix P --out FILE`); each applies

@@ -16,7 +16,9 @@ readings beyond ``MIN_G``; a reading equal to it (within ``REL_TOL``, a few coun
 converter) counts as another hit of that level, a larger one starts a new level. A level hit
 ``REPEATS`` times is the sensor's range: that hit and every later reading at it is clipped (a
 flat top of three samples, or one sample at the same value in three shocks). A sensor whose
-range is known (``limits``) has every reading at its limit clipped at once. The test is causal
+range is known (``limits``) has every reading at its limit clipped at once, and no other. A
+coarsely quantized accelerometer (a step of more than REL_TOL of a peak) can read one peak
+value three times without a clip: give its range then. The test is causal
 (a sample is judged on what came before it), so the live node and ``wimu process`` agree.
 
 A clipped sample's acceleration is not the specific force: the fused filter is not given it for
@@ -56,7 +58,7 @@ class SaturationDetector:
     (``rows``), the same answer either way and across batches.
 
     ``limits``: the range when it is known, (lo (3,), hi (3,)) m/s^2 per axis; readings at or
-    beyond it (within REL_TOL) are clipped from the first. Counts: ``clipped`` (samples with an
+    beyond it (within REL_TOL) are clipped from the first, and only those. Counts: ``clipped`` (samples with an
     axis at its range), ``skipped`` (those and the rest of their shocks)."""
 
     def __init__(self, limits: Optional[tuple] = None, min_g: float = MIN_G, rel_tol: float = REL_TOL,
@@ -102,10 +104,8 @@ class SaturationDetector:
 
     def _axis(self, j: int, v: float) -> bool:
         m = abs(v)
-        if self.limits is not None:
-            lim = self.limits[1][j] if v > 0 else -self.limits[0][j]
-            if m >= lim * (1.0 - self.tol):
-                return True
+        if self.limits is not None:  # the range known: only readings at it (no flat tops to guess)
+            return m >= (self.limits[1][j] if v > 0 else -self.limits[0][j]) * (1.0 - self.tol)
         if m < self.min:
             return False
         k = 2 * j + (v < 0)
