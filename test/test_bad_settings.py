@@ -360,3 +360,34 @@ def test_a_parameter_set_at_run_time_is_refused_not_silently_ignored(ros_env, tm
         rclpy.shutdown()
         code = stop_process(proc)
     assert code == 0, log.read_text()
+
+
+def test_the_shipped_config_warns_of_no_parameter_and_a_node_scoped_p_wins(ros_env, tmp_path):
+    """The README's `--params-file config/wimu.yaml` for one node: its `/**` section's names
+    (`method`, for orientation and joint_angles) are not 'unknown' to the driver, while a
+    typo given with -p still is; a plain `-p source:=sim` loses to the file's wimu_driver
+    section (ROS 2's rule), `-p wimu_driver:source:=sim` wins (what the README shows)."""
+    def run(*params: str, until: str) -> tuple[int, str]:
+        log = tmp_path / 'driver.log'
+        with open(log, 'w') as out:
+            proc = subprocess.Popen([sys.executable, '-m', 'wimu_ros.nodes.driver', '--ros-args',
+                                     '--params-file', str(REPO / 'config' / 'wimu.yaml'), *params],
+                                    env=ros_env, stdout=out, stderr=subprocess.STDOUT, cwd=REPO,
+                                    start_new_session=True)
+        try:
+            end = time.monotonic() + 60
+            while until not in log.read_text() and time.monotonic() < end and proc.poll() is None:
+                time.sleep(0.1)
+        finally:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGINT)
+            code = proc.wait(timeout=30)
+        return code, log.read_text()
+
+    # the file's wimu_driver section (source: serial, port: /dev/ttyUSB0) beats a plain -p
+    code, text = run('-p', 'source:=sim', '-p', 'port:=/dev/nonexistent_tty', until='serial port')
+    assert code == 0 and 'serial port /dev/ttyUSB0' in text and 'source sim' not in text, text
+    code, text = run('-p', 'wimu_driver:source:=sim', '-p', 'stale_timout:=3.0', until='source sim')
+    assert code == 0 and 'source sim: simulated arm' in text, text
+    unknown = [ln.split(']: ', 1)[1] for ln in text.splitlines() if 'unknown parameter' in ln]
+    assert unknown == ["unknown parameter 'stale_timout' ignored; did you mean 'stale_timeout'?"], text

@@ -44,7 +44,7 @@ def _ros_parameters(args: argparse.Namespace, ros_argv: list[str]) -> None:
         for decl in CalibrationSettings.params():
             if values[decl.name] != decl.default:   # given as a parameter
                 setattr(args, decl.name, values[decl.name])
-        for line in unknown_parameters([node]):
+        for line in unknown_parameters([node], ['calibrate', *ros_argv]):
             node.get_logger().warning(line)
     finally:
         node.destroy_node()

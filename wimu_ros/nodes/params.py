@@ -85,9 +85,43 @@ def declare_all(node, params: Sequence[Param]) -> dict[str, Any]:
     return values
 
 
-def unknown_parameters(nodes: Sequence[Any]) -> list[str]:
+def shared_file_parameters(args=None) -> set[str]:
+    """Names that only a params file's wildcard sections (``/**``, ``/**/name``...) give:
+    meant for several nodes (the shipped config/wimu.yaml's ``/**`` ``method`` is the
+    orientation's and joint_angles', not the driver's), so a node that does not declare one of them
+    is not warned for it. A name also given with ``-p`` is not among them (``-p`` is for every
+    node too, but typed for this run: a typo there is warned)."""
+    import sys
+
+    argv = list(sys.argv if args is None else args)
+    files, cli = [], set()
+    for flag, value in zip(argv, argv[1:]):
+        if flag == '--params-file':
+            files.append(value)
+        elif flag in ('-p', '--param') and ':=' in value:
+            cli.add(value.split(':=', 1)[0].rsplit(':', 1)[-1])
+    if not files:
+        return set()
+    import yaml
+
+    names: set[str] = set()
+    for path in files:
+        try:
+            with open(path, encoding='utf-8') as f:
+                data = yaml.safe_load(f)
+        except (OSError, UnicodeDecodeError, yaml.YAMLError):
+            continue
+        for key, section in (data.items() if isinstance(data, dict) else ()):
+            params = section.get('ros__parameters') if isinstance(section, dict) else None
+            if '*' in str(key) and isinstance(params, dict):
+                names |= {str(n) for n in params}
+    return names - cli
+
+
+def unknown_parameters(nodes: Sequence[Any], args=None) -> list[str]:
     """One line per parameter given (-p, params file) that none of ``nodes`` declares,
-    with the closest declared name (a typo like ``metod`` is otherwise silently ignored)."""
+    with the closest declared name (a typo like ``metod`` is otherwise silently ignored);
+    not for the names of a params file's wildcard sections (``shared_file_parameters``)."""
     import difflib
 
     declared: set[str] = set()
@@ -96,7 +130,7 @@ def unknown_parameters(nodes: Sequence[Any]) -> list[str]:
         declared |= set(node._parameters)
         given |= set(getattr(node, '_parameter_overrides', {}))
     lines = []
-    for name in sorted(given - declared):
+    for name in sorted(given - declared - shared_file_parameters(args)):
         close = difflib.get_close_matches(name, sorted(declared), n=1, cutoff=0.6)
         lines.append(f"unknown parameter '{name}' ignored" +
                      (f"; did you mean '{close[0]}'?" if close else
@@ -241,7 +275,7 @@ def run_nodes(factories: Sequence[Callable[[], Any]], args=None, events: bool = 
         for factory in factories:
             nodes.append(factory())
             executor.add_node(nodes[-1])
-        for line in unknown_parameters(nodes):
+        for line in unknown_parameters(nodes, args):
             nodes[0].get_logger().warning(line)
         freeze_startup_objects()
         spin_until_interrupted(executor)
