@@ -391,3 +391,21 @@ def test_the_shipped_config_warns_of_no_parameter_and_a_node_scoped_p_wins(ros_e
     assert code == 0 and 'source sim: simulated arm' in text, text
     unknown = [ln.split(']: ', 1)[1] for ln in text.splitlines() if 'unknown parameter' in ln]
     assert unknown == ["unknown parameter 'stale_timout' ignored; did you mean 'stale_timeout'?"], text
+
+
+def test_shared_file_parameters_are_those_of_sections_for_any_node(tmp_path):
+    from wimu_ros.nodes.params import shared_file_parameters
+
+    f = tmp_path / 'p.yaml'
+    f.write_text('/**:\n  ros__parameters:\n    method: fused\n    sensors: ["1:a"]\n'
+                 '/**/wimu_orientation:\n  ros__parameters:\n    metod: x\n'
+                 '/left_arm/*:\n  ros__parameters:\n    side: left\n'
+                 'wimu_driver:\n  ros__parameters:\n    prot: 1\n')
+    argv = ['node', '--ros-args', '--params-file', str(f)]
+    assert shared_file_parameters(argv) == {'method', 'sensors', 'side'}
+    # a name also given with -p (plain or node-scoped) is warned when unknown
+    assert shared_file_parameters(argv + ['-p', 'method:=paper', '-p', 'x:side:=r']) == {'sensors'}
+    assert shared_file_parameters(['node', '--ros-args', '-p', 'method:=paper']) == set()
+    bad = tmp_path / 'bad.yaml'
+    bad.write_bytes(b'\xff\xfe: [')
+    assert shared_file_parameters(['node', '--ros-args', '--params-file', str(bad)]) == set()

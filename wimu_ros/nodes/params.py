@@ -86,7 +86,8 @@ def declare_all(node, params: Sequence[Param]) -> dict[str, Any]:
 
 
 def shared_file_parameters(args=None) -> set[str]:
-    """Names that only a params file's wildcard sections (``/**``, ``/**/name``...) give:
+    """Names that only a params file's sections for any node (``/**``, ``/ns/*``; not
+    ``/**/wimu_orientation``, which names its node) give:
     meant for several nodes (the shipped config/wimu.yaml's ``/**`` ``method`` is the
     orientation's and joint_angles', not the driver's), so a node that does not declare one of them
     is not warned for it. A name also given with ``-p`` is not among them (``-p`` is for every
@@ -113,7 +114,7 @@ def shared_file_parameters(args=None) -> set[str]:
             continue
         for key, section in (data.items() if isinstance(data, dict) else ()):
             params = section.get('ros__parameters') if isinstance(section, dict) else None
-            if '*' in str(key) and isinstance(params, dict):
+            if '*' in str(key).rsplit('/', 1)[-1] and isinstance(params, dict):  # /**, /ns/*: any node
                 names |= {str(n) for n in params}
     return names - cli
 
