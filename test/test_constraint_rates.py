@@ -170,3 +170,28 @@ def test_a_parent_that_stops_does_not_stop_the_child(monkeypatch):
     assert [got[p]['stamp'].tolist() for p in ('/a', '/b')] == [res[p]['stamp'].tolist() for p in ('/a', '/b')]
     notes = [n for n in stage.notes() if 'no sample of' in n]
     assert notes == ['warning: ' + lines[0]], stage.notes()
+
+
+def test_a_sensor_that_never_comes_is_not_said_as_a_parent_that_stopped():
+    """/a (80 Hz):/b (100 Hz) and /a:/c, /c never comes: the samples of /a and /b go out every
+    ``max_queue`` samples of /b (the release cannot wait for /c), and /b's last ones before each
+    such release have no later sample of /a yet; /a did not stop (its next sample comes a period later): nothing
+    is said of /a stopping. (Before: 'no sample of /a after ... while /b goes on', a false
+    warning on every recording with a sensor missing.) A real stop of /a is still said once."""
+    spec, _, res = standin('hinge', 0.0, 5, 4, 0, duration=30.0)
+    axes = spec.split(':', 3)[3]
+    for stop in (None, 15.0):
+        if stop is not None:
+            spec, _, res = standin('hinge', 0.0, 5, 4, 0, duration=30.0, stop_a=stop)
+        cc = cs.ChainCorrector([cs.parse_spec(spec), cs.parse_spec('/a:/c:hinge:' + axes)], rate_hz=100.0)
+        n, lines = 0, []
+        for p, k in live_order(res):
+            n += len(cc.push(p, *cs._row_args(res[p], k, float(res[p]['stamp'][k]) * 1e-9)))
+            lines += cs.stop_lines(cc, T0)
+        n += len(cc.flush())
+        lines += cs.stop_lines(cc, T0)
+        assert n == len(res['/a']['stamp']) + len(res['/b']['stamp'])
+        if stop is None:
+            assert lines == [] and cc.stops == {}, lines
+        else:
+            assert len(lines) == 1 and 'no sample of /a after 14.99 s' in lines[0], lines

@@ -65,7 +65,9 @@ heading frame (offsets add along the chain). The parent's orientation at a child
 both sides (``ChainCorrector._parent_at``): the release waits for them anyway (a sample goes
 out once every sensor has passed its stamp), so nothing waits longer. A parent that stops:
 after ``max_queue`` samples of the others they go out anyway, the child paired with the
-parent's newest sample for at most ``pairing.MAX_GAP`` s, said once (``stop_lines``). Paired
+parent's newest sample for at most ``pairing.MAX_GAP`` s, said once (``stop_lines``) when the
+child is more than that past the parent's last (a release that could not wait for a sensor
+that never came also leaves a child's last samples ahead of a parent that goes on). Paired
 with the newest sample instead, up to a parent period old, a 25 Hz hinge turning at 60 deg/s
 with the child half a period after its parent was 1.63 deg RMSE against 0.56 with the
 stamps aligned; now 0.56 (test_constraint_rates).
@@ -1195,6 +1197,12 @@ class ChainCorrector:
         with its parent's newest sample because no later one came (the parent stopped; said once)."""
         self.stop_news: list[str] = []
         """children of ``stops`` the live node has not said yet (``stop_lines``)."""
+        self._stop_seen: dict[str, tuple[float, float]] = {}
+        """child -> (parent's last stamp, child's stamp): paired with the parent's newest sample for
+        want of a later one, not said yet: a release that could not wait (``max_queue``, a sensor
+        that never came) leaves a child's last samples ahead of a parent that has not stopped; said
+        (``stops``) once the child is more than ``MAX_GAP`` s past it, dropped when the parent's
+        next sample comes."""
         self._final = False
         """``flush`` is releasing (the end: a child after its parent's last sample is no news)."""
 
@@ -1228,6 +1236,9 @@ class ChainCorrector:
         self.queues[prefix].append((stamp, self.rank[prefix], tuple(quat6), tuple(quat9), float(vqf_delta),
                                     None if mag is None else tuple(mag), ok, payload, raw))
         self.last_pushed[prefix] = stamp
+        if self._stop_seen:
+            for c in [c for c in self._stop_seen if self.parent[c] == prefix]:
+                del self._stop_seen[c]  # the parent goes on: it did not stop
         if any(v is None for v in self.last_pushed.values()):
             if len(self.queues[prefix]) > self.s.max_queue:
                 return self._release(max(q[-1][0] for q in self.queues.values() if q))
@@ -1338,8 +1349,7 @@ class ChainCorrector:
         nxt = self._next_of(a, events, k)
         if nxt is None or not nxt[6] or t > nxt[0] or nxt[0] - t0 > MAX_GAP:
             if nxt is None and not self._final and p not in self.stops:
-                self.stops[p] = (t0, t)
-                self.stop_news.append(p)
+                self._stop_seen.setdefault(p, (t0, t))
             return par.q6, par.raw
         if t == nxt[0]:
             return nxt[2], par.raw if nxt[8] is None else nxt[8]
@@ -1372,6 +1382,9 @@ class ChainCorrector:
         if p not in self.parent:
             return Released(p, stamp, q9 if self.mode == 'combined' else q6, False, payload)
         par = self.latest[self.parent[p]]
+        if p in self._stop_seen and stamp - self.seen[self.parent[p]] > MAX_GAP:  # the parent stopped: said
+            self.stops[p] = self._stop_seen.pop(p)
+            self.stop_news.append(p)
         if par is not None and stamp - self.seen[self.parent[p]] <= MAX_GAP:  # no pair with a parent gone
             want_raw = raw is not None and par.raw is not None and not self.joints[p].has_axes
             q_a, raw_a = self._parent_at(p, stamp, par, events, k, want_raw)
@@ -1484,6 +1497,8 @@ class ChainCorrector:
         for p, st in zip(self.prefixes, last.tolist()):
             self.last_pushed[p] = st
             self.queues[p].clear()
+        for c in [c for c in self._stop_seen if np.any(both.rank == self.rank[self.parent[c]])]:
+            del self._stop_seen[c]  # (as ``push``: the parent went on)
         rest = both.take(np.arange(n_out, len(both)))
         for k in range(len(rest)):
             p = self.prefixes[int(rest.rank[k])]
