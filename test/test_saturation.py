@@ -214,3 +214,25 @@ def test_a_range_given_in_g_finds_every_clipped_sample():
     assert plain.saturation.limits is None
     with pytest.raises(SettingError, match="accel_range_g"):
         OrientationSettings(method='fused', accel_range_g=1.0)
+
+
+def test_a_known_range_under_the_shock_threshold_is_found():
+    """``accel_range_g`` 1.5 (the smallest allowed; MMA7361-class parts at 1.5 g): its limit is
+    1.47 g (2 % margin), under the 1.5 g norm a sample must reach to be looked at. A reading at
+    the limit on one axis with the others near 0 (a converter stopping a little short, the
+    margin's reason) is clipped, and the shock's tail goes on down to the limit, not 1.5 g.
+    (Before: never judged, nothing clipped.)"""
+    lo, hi = sat.range_limits(1.5)
+    a = np.zeros((6, 3))
+    a[:, 2] = 0.05 * G
+    a[1, 0] = hi[0]                 # at the limit: clipped
+    a[2, 0] = 1.49 * G              # over the limit too: clipped
+    a[3, 0] = 1.40 * G              # under the limit, norm under it: used
+    a[4, 1] = lo[1] * 1.001         # beyond the negative limit: clipped
+    d = sat.SaturationDetector((lo, hi))
+    assert np.flatnonzero(d.rows(a)).tolist() == [1, 2, 4]
+    one = sat.SaturationDetector((lo, hi))
+    assert [i for i, r in enumerate(a) if one.step(r)] == [1, 2, 4]
+    assert (d.clipped, d.skipped) == (3, 3)
+    # a range of 4 g: the threshold stays 1.5 g (the --accel-range rows unchanged)
+    assert sat.SaturationDetector(sat.range_limits(4.0)).min == 1.5 * G

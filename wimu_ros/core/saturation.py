@@ -58,7 +58,9 @@ class SaturationDetector:
     (``rows``), the same answer either way and across batches.
 
     ``limits``: the range when it is known, (lo (3,), hi (3,)) m/s^2 per axis; readings at or
-    beyond it (within REL_TOL) are clipped from the first, and only those. Counts: ``clipped`` (samples with an
+    beyond it (within REL_TOL) are clipped from the first, and only those (a limit under
+    ``min_g``, a 1.5 g range's 1.47 g, lowers the norm a sample must reach to be looked at, and
+    a shock's tail, to it). Counts: ``clipped`` (samples with an
     axis at its range), ``skipped`` (those and the rest of their shocks)."""
 
     def __init__(self, limits: Optional[tuple] = None, min_g: float = MIN_G, rel_tol: float = REL_TOL,
@@ -67,6 +69,8 @@ class SaturationDetector:
         self.tol = float(rel_tol)
         self.repeats = int(repeats)
         self.limits = None if limits is None else (np.asarray(limits[0], float), np.asarray(limits[1], float))
+        if self.limits is not None:  # a range under min_g (1.5 g given): its readings are looked at too
+            self.min = min(self.min, float(np.min(np.abs(np.concatenate(self.limits)))) * (1.0 - self.tol))
         self.level = [0.0] * 6
         """Per axis and sign (x+, x-, y+, ...): the running extreme |reading| beyond ``min``."""
         self.hits = [0] * 6
