@@ -236,3 +236,35 @@ def test_a_known_range_under_the_shock_threshold_is_found():
     assert (d.clipped, d.skipped) == (3, 3)
     # a range of 4 g: the threshold stays 1.5 g (the --accel-range rows unchanged)
     assert sat.SaturationDetector(sat.range_limits(4.0)).min == 1.5 * G
+
+
+def _swing(amp: float, lsb: float, rail_counts: float, seed: int = 1, seconds: float = 120.0) -> np.ndarray:
+    """A 1 Hz swing at 100 Hz: x reads 1 g plus ``amp`` g at each peak (2 mg noise per axis), in
+    steps of ``lsb`` m/s^2, the converter stopping at +-``rail_counts`` steps."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(0.0, seconds, 0.01)
+    a = np.stack([G * (1.0 + amp * np.maximum(0.0, np.sin(2 * np.pi * t)) ** 2),
+                  0.2 * G * np.sin(np.pi * t), np.zeros(len(t))], axis=1) + rng.normal(0.0, 0.002 * G, (len(t), 3))
+    return np.clip(np.round(a / lsb), -rail_counts, rail_counts) * lsb
+
+
+@pytest.mark.parametrize('lsb, rail', [(4 * G / 4096, 2047), (1e-3 * G, 2000), (0.01, 1961)],
+                         ids=['12-bit at 2 g (Shimmer3 low-noise)', 'integer mg', '0.01 m/s^2 (BNO055)'])
+def test_a_coarse_accelerometer_in_motion_is_no_clip_and_its_rail_is(lsb, rail):
+    """A coarse accelerometer (a step of 1 mg, 100 times REL_TOL of a 1.8 g peak) swinging to
+    1.8 g, under its 2 g range: its running top is read again at later peaks, three times in
+    two minutes, but the readings just under it are many more: a smooth top, no clip, no
+    warning (before: 1-2 samples taken for clipped, 'saturated ... up to 1.80 g', and the
+    rest of their shocks skipped).
+    The same swing to 2.6 g, beyond the range: every sample at the rail but the first two hits
+    is clipped, as before."""
+    for seed in range(6):  # (before: 1-2 samples clipped on 5 of the 6 seeds of each)
+        d = sat.SaturationDetector()
+        assert not d.rows(_swing(0.8, lsb, rail, seed)).any(), seed
+        assert (d.clipped, d.found) == (0, {})
+    a = _swing(1.6, lsb, rail)
+    at_rail = np.flatnonzero(a[:, 0] >= rail * lsb * (1 - 1e-12))
+    d = sat.SaturationDetector()
+    got = d.rows(a)
+    assert d.clipped == len(at_rail) - 2 and np.all(got[at_rail[2:]]) and not np.any(got[at_rail[:2]])
+    assert d.found == {0: pytest.approx(rail * lsb, rel=1e-12)}

@@ -14,11 +14,15 @@ So a clip is found as what it is, not as a large norm (real fast motion has larg
 that are right and that the filter must keep): per axis and sign, the running extreme of the
 readings beyond ``MIN_G``; a reading equal to it (within ``REL_TOL``, a few counts of a 16-bit
 converter) counts as another hit of that level, a larger one starts a new level. A level hit
-``REPEATS`` times is the sensor's range: that hit and every later reading at it is clipped (a
-flat top of three samples, or one sample at the same value in three shocks). A sensor whose
-range is known (``limits``) has every reading at its limit clipped at once, and no other. A
-coarsely quantized accelerometer (a step of more than REL_TOL of a peak) can read one peak
-value three times without a clip: give its range then. The test is causal
+``REPEATS`` times, and more often than the readings just under it (within ``NEAR``, 1 %: since
+it was set and the few before), is the sensor's range: that hit and every later reading at it
+is clipped (a flat top of three samples, or one sample at the same value in three shocks). A
+rail collects every reading beyond it, the values a little under it are passed quickly; a
+smooth top read in coarse steps (a 12-bit +-2 g accelerometer's 1 mg, readings in integer mg,
+0.01 m/s^2) reads its highest value again at later peaks, but the values just under it far
+more often: no range (a noise-free periodic signal sampled alike at every peak still can be
+taken for one). A sensor whose range is known (``limits``) has every reading at its limit
+clipped at once, and no other. The test is causal
 (a sample is judged on what came before it), so the live node and ``wimu process`` agree.
 
 A clipped sample's acceleration is not the specific force: the fused filter is not given it for
@@ -28,6 +32,7 @@ nothing changes.
 """
 from __future__ import annotations
 
+from collections import deque
 from typing import Optional
 
 import numpy as np
@@ -40,6 +45,11 @@ REL_TOL = 1e-4
 REPEATS = 3
 """Hits of one level before it is taken for the range (a flat top of three samples, or three
 shocks at the same value): one or two equal readings can be a smooth peak's top."""
+NEAR = 0.01
+"""A reading under a level by less than this fraction of it (and more than REL_TOL) is near it: a
+level is a range only while it has more hits than such near readings (``SaturationDetector``)."""
+RECENT = 4
+"""Readings of an axis and sign beyond ``min`` before a new level that are looked at for ``NEAR``."""
 MAX_SPANS = 8
 """Shocks named in the warning (the rest counted)."""
 KNOWN_RANGE_MARGIN = 0.02
@@ -74,6 +84,10 @@ class SaturationDetector:
         self.level = [0.0] * 6
         """Per axis and sign (x+, x-, y+, ...): the running extreme |reading| beyond ``min``."""
         self.hits = [0] * 6
+        self.near = [0] * 6
+        """Per axis and sign: readings just under the level (within ``NEAR``): since it was set, and
+        the ``RECENT`` readings beyond ``min`` before it (a smooth top's rising side)."""
+        self.recent = [deque(maxlen=RECENT) for _ in range(6)]
         self.in_shock = False
         """The last sample was skipped and its norm beyond ``min``: the next one may be its tail."""
         self.clipped = 0
@@ -114,15 +128,24 @@ class SaturationDetector:
             return False
         k = 2 * j + (v < 0)
         level = self.level[k]
+        recent = self.recent[k]
+        recent.append(m)
         if m > level * (1.0 + self.tol):  # beyond every reading so far: a new level (not a range yet)
+            lo, hi = m * (1.0 - NEAR), m * (1.0 - self.tol)
             self.level[k], self.hits[k] = m, 1
+            self.near[k] = sum(lo <= r < hi for r in recent)
             self.ranges.pop(k, None)
         elif m >= level * (1.0 - self.tol):
             self.hits[k] += 1
-            if self.hits[k] >= self.repeats:
+            if self.hits[k] >= self.repeats and self.hits[k] > self.near[k]:
                 self.ranges.setdefault(k, level)
                 self.found.setdefault(k, level)
                 return True
+            self.ranges.pop(k, None)
+        elif m >= level * (1.0 - NEAR):  # just under the level: a smooth top's, not a rail's
+            self.near[k] += 1
+            if self.near[k] >= self.hits[k]:
+                self.ranges.pop(k, None)
         # another axis's range (one full-scale setting for all axes): the same value is a clip here too
         return any(abs(m - r) <= self.tol * r for r in self.ranges.values())
 

@@ -446,7 +446,8 @@ class OrientationSettings(Settings):
     accel_range_g: float = setting(
         0.0, "the accelerometers' range per axis (g) when known (fused): a reading within 2 % of it is "
         "taken as clipped from the first and not used for the tilt, and only such readings; 0: unknown, "
-        "a clip is found as an axis reading the same extreme beyond 1.5 g three times (core.saturation)",
+        "a clip is found as an axis reading the same extreme beyond 1.5 g three times, more often than the "
+        "values just under it (core.saturation)",
         check=lambda v: float(v) == 0.0 or 1.5 <= float(v) <= 1000.0, allowed='0 (unknown) or 1.5 <= g <= 1000',
         flag='--accel-range', metavar='G')
     prefixes: list = setting(
