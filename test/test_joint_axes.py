@@ -452,3 +452,34 @@ def test_elbow_axes_with_3_deg_soft_tissue_err_only_where_the_motion_hardly_obse
             return min(least_squares(lambda q: jx._elbow_residual(Ra, Rb, tau, j1, j2, q[0], q[1], q[2]),
                                      [e.heading_offset + k, 0.0, 0.0]).cost for k in (-0.3, 0.0, 0.3))
         assert cost(e.axis_a, e.axis_b) < cost(p.axis_a, p.axis_b)
+
+
+def test_a_parent_that_does_not_sway_leaves_the_axis_heading_unobserved():
+    """``_axis_from_parts`` without a field: gravity's part along the axis gives one equation;
+    the parent's sway the others. A parent whose accelerometer reads the same every sample (a
+    noise-free stand-in, a parent held in a vice) gives none: the heading of A's axis is not
+    observed, so no axis (the caller keeps the heading's choice), not one 'with a standard
+    error of 0 deg' (before: 3.6e-17 deg, the hint moved onto the gravity equation, 13 deg
+    off the truth, taken). With the parent swaying 2 deg the axis is found, its error small."""
+    n, rate = 3000, 100.0
+    truth = np.array([0.3, 0.9, 0.3]) / np.linalg.norm([0.3, 0.9, 0.3])
+    jb, up = np.array([0.0, 1.0, 0.0]), np.array([0.0, 0.0, 1.0])
+    hint = np.array([0.5, 0.8, 0.2]) / np.linalg.norm([0.5, 0.8, 0.2])
+    rng = np.random.default_rng(0)
+    t = np.arange(n) / rate
+    for sway_deg in (0.0, 2.0):
+        # A's gravity tilted by its sway about x and y; B reads gravity's part along the axis
+        # as A does (j . f_a = j_b . f_b) plus motion across it
+        ax = np.radians(sway_deg) * np.sin(2 * np.pi * 0.3 * t)
+        ay = np.radians(sway_deg) * np.sin(2 * np.pi * 0.17 * t + 1.0)
+        fa = 9.80665 * Rotation.from_rotvec(np.stack([ax, ay, 0 * t], 1)).apply(up)
+        fb = np.zeros((n, 3))
+        fb[:, 1] = fa @ truth
+        fb[:, [0, 2]] = rng.normal(0.0, 3.0, (n, 2))
+        got = jx._axis_from_parts(jb, hint, fa, fb, None, None, rate, up)
+        if sway_deg == 0.0:
+            assert got is None
+        else:
+            axis, sd, field = got
+            assert not field and sd < 1.0
+            assert math.degrees(math.acos(min(1.0, float(axis @ truth)))) < 0.5

@@ -650,7 +650,8 @@ def _axis_from_parts(jb, ja_hint, fa, fb, ma, mb, rate: float, up) -> Optional[t
     offsets and see the axis from the directions A sways about. Weighted least squares on the
     unit sphere, each group's weight from its own residual; ``ma``/``mb`` None or not finite:
     gravity alone. (j, standard error of j's heading about A's vertical ``up`` (deg), whether
-    the field was used), or None where the rows are too few or it does not converge."""
+    the field was used), or None where the rows are too few, it does not converge or nothing
+    observes the heading (a parent whose readings do not sway at all, no field: one equation)."""
     ok = np.all(np.isfinite(np.hstack([fa, fb])), axis=1)
     field = ma is not None and mb is not None
     if field:
@@ -701,6 +702,9 @@ def _axis_from_parts(jb, ja_hint, fa, fb, ma, mb, rate: float, up) -> Optional[t
     if size < 0.1:  # an axis about vertical: no heading of it to speak of
         return None
     hc = T.T @ (h / size)
+    sv, vt = np.linalg.svd(A @ T)[1:]
+    if np.any(np.abs(vt[sv <= 1e-9 * max(float(sv[0]), 1e-300)] @ hc) > 1e-6):
+        return None  # the heading not observed at all (one equation, no sway): pinv would say 0 deg
     sd = math.degrees(math.sqrt(max(0.0, float(hc @ cov @ hc))) / size)
     return (j, sd, field) if np.all(np.isfinite(j)) and math.isfinite(sd) else None
 
