@@ -195,3 +195,26 @@ def test_a_sensor_that_never_comes_is_not_said_as_a_parent_that_stopped():
             assert lines == [] and cc.stops == {}, lines
         else:
             assert len(lines) == 1 and 'no sample of /a after 14.99 s' in lines[0], lines
+
+
+def test_a_parent_gap_longer_than_max_gap_is_said_once():
+    """/a (100 Hz) silent from 10 to 11.8 s (longer than MAX_GAP), /b (200 Hz) goes on: /b is
+    paired with /a's newest sample until MAX_GAP, said once even though /a comes back before
+    the child's stamps are MAX_GAP past its last (/b's queue is released every 200 samples, 1 s);
+    a gap of 0.5 s is not said."""
+    for gap, said in ((1.8, True), (0.5, False)):
+        spec, _, res = standin('hinge', 0.0, 4, 2, 0, duration=20.0)
+        t = res['/a']['stamp'] * 1e-9 - T0
+        keep = ~((t >= 10.0) & (t < 10.0 + gap))
+        res['/a'] = {k: v[keep] for k, v in res['/a'].items()}
+        cc = cs.ChainCorrector([cs.parse_spec(spec)], rate_hz=100.0)
+        lines = []
+        for p, k in live_order(res):
+            cc.push(p, *cs._row_args(res[p], k, float(res[p]['stamp'][k]) * 1e-9))
+            lines += cs.stop_lines(cc, T0)
+        cc.flush()
+        lines += cs.stop_lines(cc, T0)
+        if said:
+            assert len(lines) == 1 and 'no sample of /a after 9.99 s' in lines[0], lines
+        else:
+            assert lines == [], lines

@@ -1201,8 +1201,8 @@ class ChainCorrector:
         """child -> (parent's last stamp, child's stamp): paired with the parent's newest sample for
         want of a later one, not said yet: a release that could not wait (``max_queue``, a sensor
         that never came) leaves a child's last samples ahead of a parent that has not stopped; said
-        (``stops``) once the child is more than ``MAX_GAP`` s past it, dropped when the parent's
-        next sample comes."""
+        (``stops``) once the child is more than ``MAX_GAP`` s past it or the parent's next sample
+        comes more than that after its last, dropped when that next sample comes sooner."""
         self._final = False
         """``flush`` is releasing (the end: a child after its parent's last sample is no news)."""
 
@@ -1238,7 +1238,10 @@ class ChainCorrector:
         self.last_pushed[prefix] = stamp
         if self._stop_seen:
             for c in [c for c in self._stop_seen if self.parent[c] == prefix]:
-                del self._stop_seen[c]  # the parent goes on: it did not stop
+                if stamp - self._stop_seen[c][0] > MAX_GAP:  # back after a gap: it did stop (said)
+                    self.stops[c] = self._stop_seen[c]
+                    self.stop_news.append(c)
+                del self._stop_seen[c]  # (else the parent went on: it did not stop)
         if any(v is None for v in self.last_pushed.values()):
             if len(self.queues[prefix]) > self.s.max_queue:
                 return self._release(max(q[-1][0] for q in self.queues.values() if q))
