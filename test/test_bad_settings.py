@@ -409,3 +409,19 @@ def test_shared_file_parameters_are_those_of_sections_for_any_node(tmp_path):
     bad = tmp_path / 'bad.yaml'
     bad.write_bytes(b'\xff\xfe: [')
     assert shared_file_parameters(['node', '--ros-args', '--params-file', str(bad)]) == set()
+
+
+def test_a_launch_files_parameters_are_this_nodes_and_a_typo_there_is_warned(tmp_path):
+    """launch_ros gives a Node's ``parameters=[{...}]`` as a temporary file ``launch_params_*``
+    whose one section is ``/**`` (``Node._create_params_file_from_dict``): those names are meant
+    for this node, as ``-p`` is, so one it does not declare (a typo in the launch file) is
+    warned. (Before: taken for a shared file's, every launch-file typo silently ignored.)"""
+    from wimu_ros.nodes.params import shared_file_parameters
+
+    f = tmp_path / 'launch_params_k2v9q1'
+    f.write_text('/**:\n  ros__parameters:\n    metod: fused\n    rate_hz: 100.0\n')
+    assert shared_file_parameters(['node', '--ros-args', '--params-file', str(f)]) == set()
+    shared = tmp_path / 'lab.yaml'  # a params file of the lab's own (launch's parameters=['lab.yaml'] too)
+    shared.write_text(f.read_text())
+    assert shared_file_parameters(['node', '--ros-args', '--params-file', str(shared), '--params-file', str(f)]) \
+        == {'metod', 'rate_hz'}

@@ -5,6 +5,7 @@ the value given and the allowed values, and exits with status 2.
 """
 from __future__ import annotations
 
+import os
 from typing import Any, Callable, Sequence
 
 from rcl_interfaces.msg import ParameterDescriptor
@@ -85,13 +86,19 @@ def declare_all(node, params: Sequence[Param]) -> dict[str, Any]:
     return values
 
 
+LAUNCH_PARAMS_PREFIX = 'launch_params_'
+"""launch_ros writes a Node's ``parameters=[{...}]`` dicts to a temporary file named so, under
+``/**`` (``Node._create_params_file_from_dict``): one node's parameters, not a shared file's."""
+
+
 def shared_file_parameters(args=None) -> set[str]:
     """Names that only a params file's sections for any node (``/**``, ``/ns/*``; not
     ``/**/wimu_orientation``, which names its node) give:
     meant for several nodes (the shipped config/wimu.yaml's ``/**`` ``method`` is the
     orientation's and joint_angles', not the driver's), so a node that does not declare one of them
     is not warned for it. A name also given with ``-p`` is not among them (``-p`` is for every
-    node too, but typed for this run: a typo there is warned)."""
+    node too, but typed for this run: a typo there is warned), nor one of a launch file's
+    ``parameters=[{...}]`` (``LAUNCH_PARAMS_PREFIX``: for this node, though under ``/**``)."""
     import sys
 
     argv = list(sys.argv if args is None else args)
@@ -107,6 +114,8 @@ def shared_file_parameters(args=None) -> set[str]:
 
     names: set[str] = set()
     for path in files:
+        if os.path.basename(path).startswith(LAUNCH_PARAMS_PREFIX):
+            continue  # a launch file's parameters=[{...}] for this node: as -p (a typo warned)
         try:
             with open(path, encoding='utf-8') as f:
                 data = yaml.safe_load(f)
