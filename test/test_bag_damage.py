@@ -187,3 +187,28 @@ def test_a_damaged_sqlite3_index_is_named_and_rebuilt_by_reindex(processed, tmp_
             [(t, ts, bytes(d)) for t, _, ts, d in good.raw_messages()]
     res = wimu('process', str(bag), str(tmp_path / 'out'))
     assert res.returncode == 0, res.stderr
+
+
+def test_a_sqlite3_bag_whose_rows_are_damaged_says_why_reindex_cannot_mend_it(processed, tmp_path):
+    """The messages table's own root page overwritten (not only an index): reindex cannot copy
+    the rows out; it says so in one line (exit 1), the original file left as it was, no copy
+    left beside it. (Before: the reason was dropped and the file reopened, 'not a readable
+    sqlite3 bag (database disk image is malformed)', the first connection left open.)"""
+    import shutil
+
+    bag = tmp_path / 'bag'
+    shutil.copytree(processed / 'sim_sqlite3', bag)
+    db = next(bag.glob('*.db3'))
+    with sqlite3.connect(db) as conn:
+        page = conn.execute('PRAGMA page_size').fetchone()[0]
+        root = conn.execute("SELECT rootpage FROM sqlite_master WHERE name = 'messages'").fetchone()[0]
+    with open(db, 'r+b') as f:
+        f.seek((root - 1) * page + 8)
+        f.write(bytes(random.Random(4).randrange(256) for _ in range(page - 8)))
+    before = db.read_bytes()
+    res = wimu('reindex', '--force', str(bag))
+    assert res.returncode == 1 and 'Traceback' not in res.stderr, res.stderr
+    last = res.stderr.strip().splitlines()[-1]
+    assert f'{db.name}: damaged (' in last and 'its rows could not be copied out' in last, res.stderr
+    assert db.read_bytes() == before and sorted(p.name for p in bag.iterdir()) == sorted(
+        p.name for p in (processed / 'sim_sqlite3').iterdir())

@@ -449,7 +449,8 @@ def _rebuild_damaged_indexes(conn: sqlite3.Connection, db: Path) -> str | None:
     (the tables' own b-trees), into a new file, whose indexes are then built from them
     (REINDEX, DROP INDEX and VACUUM all walk the damaged index pages and fail), and the copy
     takes the file's place once it passes the check. What was found and done, or None when
-    the check passes. ``conn`` is closed when the file was replaced."""
+    the check passes; RepairError (the file left as it was) when the rows cannot be copied out
+    whole. ``conn`` is closed when the file was replaced."""
     problems = [r[0] for r in conn.execute('PRAGMA quick_check')]
     if problems == ['ok']:
         return None
@@ -478,10 +479,11 @@ def _rebuild_damaged_indexes(conn: sqlite3.Connection, db: Path) -> str | None:
             new.close()
     except sqlite3.DatabaseError as exc:
         copy.unlink(missing_ok=True)
-        return f'damaged ({problems[0]}); its rows could not be copied out ({exc})'
+        raise RepairError(f'{db}: damaged ({problems[0]}); its rows could not be copied out ({exc})') from None
     if after != ['ok']:
         copy.unlink(missing_ok=True)
-        return f'damaged ({problems[0]}); a copy of its rows is damaged too ({_first_problem(after)})'
+        raise RepairError(f'{db}: damaged ({problems[0]}); a copy of its rows is damaged too '
+                          f'({_first_problem(after)})')
     conn.close()
     os.replace(copy, db)
     return f'damaged index rebuilt from the messages table (quick_check said: {problems[0]})'
