@@ -155,11 +155,9 @@ def test_output_under_a_missing_folder_is_refused(tmp_path):
     assert not (tmp_path / 'typo').exists()
 
 
-def test_a_damaged_sqlite3_index_is_named_and_rebuilt_by_reindex(processed, tmp_path):
-    """Bytes overwritten in the timestamp index of a .db3 (the rows intact): every read by
-    timestamp fails 'database disk image is malformed'. The tools say how to mend it in one
-    line, `wimu reindex --force` rebuilds the index from the table, and then every message is
-    read again (the same output as the undamaged bag's)."""
+def _overwritten_root(processed: Path, tmp_path: Path, name: str, seed: int) -> tuple[Path, Path]:
+    """A copy of the sqlite3 bag whose table or index ``name`` has its root page overwritten
+    with garbage after its header byte: (bag, its .db3)."""
     import shutil
 
     bag = tmp_path / 'bag'
@@ -167,10 +165,19 @@ def test_a_damaged_sqlite3_index_is_named_and_rebuilt_by_reindex(processed, tmp_
     db = next(bag.glob('*.db3'))
     with sqlite3.connect(db) as conn:
         page = conn.execute('PRAGMA page_size').fetchone()[0]
-        root = conn.execute("SELECT rootpage FROM sqlite_master WHERE name = 'timestamp_idx'").fetchone()[0]
-    with open(db, 'r+b') as f:          # the index's root page: garbage after its header byte
+        root = conn.execute('SELECT rootpage FROM sqlite_master WHERE name = ?', (name,)).fetchone()[0]
+    with open(db, 'r+b') as f:
         f.seek((root - 1) * page + 8)
-        f.write(bytes(random.Random(3).randrange(256) for _ in range(page - 8)))
+        f.write(bytes(random.Random(seed).randrange(256) for _ in range(page - 8)))
+    return bag, db
+
+
+def test_a_damaged_sqlite3_index_is_named_and_rebuilt_by_reindex(processed, tmp_path):
+    """Bytes overwritten in the timestamp index of a .db3 (the rows intact): every read by
+    timestamp fails 'database disk image is malformed'. The tools say how to mend it in one
+    line, `wimu reindex --force` rebuilds the index from the table, and then every message is
+    read again (the same output as the undamaged bag's)."""
+    bag, db = _overwritten_root(processed, tmp_path, 'timestamp_idx', 3)
     res = wimu('process', str(bag), str(tmp_path / 'out'))
     assert res.returncode == 1 and 'Traceback' not in res.stderr
     assert res.stderr.strip().splitlines()[-1] == (
@@ -194,17 +201,7 @@ def test_a_sqlite3_bag_whose_rows_are_damaged_says_why_reindex_cannot_mend_it(pr
     the rows out; it says so in one line (exit 1), the original file left as it was, no copy
     left beside it. (Before: the reason was dropped and the file reopened, 'not a readable
     sqlite3 bag (database disk image is malformed)', the first connection left open.)"""
-    import shutil
-
-    bag = tmp_path / 'bag'
-    shutil.copytree(processed / 'sim_sqlite3', bag)
-    db = next(bag.glob('*.db3'))
-    with sqlite3.connect(db) as conn:
-        page = conn.execute('PRAGMA page_size').fetchone()[0]
-        root = conn.execute("SELECT rootpage FROM sqlite_master WHERE name = 'messages'").fetchone()[0]
-    with open(db, 'r+b') as f:
-        f.seek((root - 1) * page + 8)
-        f.write(bytes(random.Random(4).randrange(256) for _ in range(page - 8)))
+    bag, db = _overwritten_root(processed, tmp_path, 'messages', 4)
     before = db.read_bytes()
     res = wimu('reindex', '--force', str(bag))
     assert res.returncode == 1 and 'Traceback' not in res.stderr, res.stderr
