@@ -69,3 +69,30 @@ def test_errors_name_the_option_and_too_little_motion_the_span(tmp_path, capsys)
     assert cli.main(['calibrate-axes', str(still), '--save', str(tmp_path / 'm.yaml')]) == 1
     assert 'too little motion between 0.0 and 20.0 s' in capsys.readouterr().err
     assert not (tmp_path / 'm.yaml').exists()
+
+
+def test_clipped_accelerometers_are_left_out_of_the_axes(tmp_path, capsys):
+    """benchmarks/robust.py's impacts stand-in (a 30 ms shock of 6-12 g every 6 s, clipped at 4 g;
+    seed 0) over 20-40 s: the samples core.saturation's rule marks are left out of the 6D pass
+    and the joint position, said in the line; both axes against the true ones (deg: 0.99 / 0.08
+    with them, core.joint_axes given every sample). The plain recording's line says nothing of it."""
+    import sys
+    from pathlib import Path
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / 'benchmarks'))
+    import robust as rb
+    for name, want in (('impacts, clipped at 4 g', (0.334, 0.046)), ('plain (reference)', None)):
+        case = next(c for c in rb.CASES if c.name == name)
+        rec = rb.make(case, 0)
+        bag = tmp_path / f'{bool(want)}.bag'
+        rb.write_bag(bag, case, rec)
+        assert cli.main(['calibrate-axes', str(bag), '--joint', 'hinge', '--prefix', '/lab/a', '--prefix', '/lab/b',
+                         '--start', '20', '--duration', '20']) == 0
+        out = capsys.readouterr().out
+        a, b = (np.array([float(x) for x in re.search(rf'{k} \[([^\]]*)\]', out).group(1).split(',')])
+                for k in ('axis_a', 'axis_b'))
+        errs = [min(deg(v / np.linalg.norm(v), t), deg(-v / np.linalg.norm(v), t)) for v, t in zip((a, b), rec.joints[0])]
+        if want is None:
+            assert 'clipped' not in out and max(errs) < 1.0, out
+            continue
+        assert 'the accelerometer clipped in 13 / 11 of the samples (core.saturation)' in out, out
+        assert errs == pytest.approx(want, abs=0.01), out

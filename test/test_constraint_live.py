@@ -1,6 +1,7 @@
 """The orientation node's joint constraint over real DDS equals `wimu process` (1e-9 rad)."""
 from __future__ import annotations
 
+import dataclasses
 import math
 import signal
 import subprocess
@@ -68,7 +69,11 @@ def record_and_play(rec_path: Path, src: Path, topics: list[str], rate: str, env
     return rec
 
 
-@pytest.mark.parametrize('case', ['nominal', 'hold', 'estimated_axes', 'unaligned'])
+CLIP_SHOCKS = (300, 700, 1100, 1500)
+"""``estimated_axes_clipped``: samples where a shock starts (three at +4 g on x, then its tail)."""
+
+
+@pytest.mark.parametrize('case', ['nominal', 'hold', 'estimated_axes', 'estimated_axes_clipped', 'unaligned'])
 def test_live_elbow_constraint_equals_offline(tmp_path, ros_env, case):
     """An elbow chain 16 s at 100 Hz (forearm field turned by up to 50 deg) played into
     the orientation node (``constraint: elbow``) and the joint_angles node, recorded;
@@ -82,18 +87,29 @@ def test_live_elbow_constraint_equals_offline(tmp_path, ros_env, case):
     start until the axes and the heading are known (its default with axes to estimate), the
     node with ``constraint_hold`` the same. ``unaligned``: the forearm's stamps 4 ms after the
     upper arm's (stamps of its own): each pair takes the upper arm slerped to the forearm's
-    stamp, live as offline (the orientation node alone)."""
+    stamp, live as offline (the orientation node alone). ``estimated_axes_clipped``: so, with both
+    accelerometers clipped at +4 g in four shocks within the axes' 20 s (core.saturation): the
+    same samples marked in the axis estimate's rows live and offline (``AxisRow``)."""
     hold = case == 'hold'
-    duration = 30.0 if case == 'estimated_axes' else 16.0
+    clipped = case == 'estimated_axes_clipped'
+    estimated = case in ('estimated_axes', 'estimated_axes_clipped')
+    duration = 30.0 if estimated else 16.0
     ch = sc.make_chain('elbow', duration=duration, seed=11, disturb=math.radians(50.0),
                        still=(0.0, 3.0) if hold else None)
+    if clipped:
+        acc = [ch.acc_a.copy(), ch.acc_b.copy()]
+        for a in acc:
+            for k in CLIP_SHOCKS:  # three samples at the range, then the shock's tail
+                a[k:k + 3, 0] = 4.0 * 9.80665
+                a[k + 3, 0] = 20.0
+        ch = dataclasses.replace(ch, acc_a=acc[0], acc_b=acc[1])
     src = tmp_path / 'in.bag'
     unaligned = case == 'unaligned'
     write_chain_bag(src, ch, prefixes=(UA, FA), shift_ns=(0, 4_000_000 if unaligned else 0))
     rec_path = tmp_path / 'live.bag'
     extra = (['constraint_hold:=60.0'] if hold else [f'constraint_hold:={ESTIMATED_AXES_HOLD}']
-             if case == 'estimated_axes' else [])  # (wimu process's default hold with axes to estimate)
-    elbow = ['constraints:=["/wimu/upper_arm:/wimu/forearm:elbow"]' if case == 'estimated_axes'
+             if estimated else [])  # (wimu process's default hold with axes to estimate)
+    elbow = ['constraints:=["/wimu/upper_arm:/wimu/forearm:elbow"]' if estimated
              else 'constraint:=elbow']
     joint = ['method:=fused', 'max_skew:=0.001'] + (['reference_window:=[0.5, 2.5]'] if hold else [])
     nodes = [start(['wimu_ros.nodes.orientation', '--ros-args', *sum((['-p', a] for a in NODE_PARAMS
@@ -123,13 +139,19 @@ def test_live_elbow_constraint_equals_offline(tmp_path, ros_env, case):
         rec.communicate(timeout=60)
     finally:
         stop_all(nodes + ([rec] if rec else []))
-    spec = f'{UA}:{FA}:elbow' + ('' if case == 'estimated_axes' else ':0.0,1.0,0.0:1.0,0.0,0.0')
+    spec = f'{UA}:{FA}:elbow' + ('' if estimated else ':0.0,1.0,0.0:1.0,0.0,0.0')
     offline = tmp_path / 'offline.bag'
     report = process(src, offline, ProcessOptions(method='fused', fused_preset='default', rate_hz=100.0,
                                                   max_skew=0.001, constraints=[spec],
                                                   reference_window=(0.5, 2.5) if hold else (0.0, 0.0)))
-    assert (case in ('hold', 'estimated_axes')) == any('start hold' in n and 'established' in n
-                                                       for n in report.notes), report.notes
+    assert (hold or estimated) == any('start hold' in n and 'established' in n for n in report.notes), report.notes
+    clips = [w for w in report.warnings if 'accelerometer saturated' in w]
+    assert len(clips) == (2 if clipped else 0) and all(' 10 samples with an axis at its range ' in w
+                                                       for w in clips), report.warnings
+    assert estimated == any('axes estimated: A [' in n for n in report.notes), report.notes
+    if estimated:  # the node's axes the same as wimu process's (clipped: from the same marked rows)
+        axes = next(n for n in report.notes if 'axes estimated: A [' in n).split('axes estimated: ')[1].split(' (rms')[0]
+        assert f'axes estimated: {axes}' in err, (axes, err[-3000:])
     assert hold == any(n.startswith('mounting upper_arm') for n in report.notes), report.notes
     n = len(ch.t)
     for prefix in (UA, FA):

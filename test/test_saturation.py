@@ -268,3 +268,96 @@ def test_a_coarse_accelerometer_in_motion_is_no_clip_and_its_rail_is(lsb, rail):
     got = d.rows(a)
     assert d.clipped == len(at_rail) - 2 and np.all(got[at_rail[2:]]) and not np.any(got[at_rail[:2]])
     assert d.found == {0: pytest.approx(rail * lsb, rel=1e-12)}
+
+
+def _axis_err(u, v) -> float:
+    u, v = np.asarray(u, float), np.asarray(v, float)
+    return float(np.degrees(np.arccos(min(1.0, abs(u @ v) / np.linalg.norm(u) / np.linalg.norm(v)))))
+
+
+def _marks(rec) -> list:
+    """Each sensor's ``accel_skipped`` of the fused filter over the whole recording."""
+    marks = []
+    for t, (g, a, _) in zip(rec.true_t, rec.signals):
+        marks.append(FusedMethod(preset='default').batch(a, None, g, np.diff(np.concatenate([[t[0] - 0.01], t])))
+                     ['accel_skipped'])
+    return marks
+
+
+def _impact_span(seed: int, t0: float):
+    """The impacts stand-in clipped at 4 g, 20 s of it from t0 (B's samples, A's of the same
+    stamps), and both sensors' ``accel_skipped`` of the fused filter over the whole recording
+    (the causal rule, as the constraint's rows carry them)."""
+    rec = rb.make(next(c for c in rb.CASES if c.name == 'impacts, clipped at 4 g'), seed)
+    marks = _marks(rec)
+    ta, tb = rec.true_t
+    sel = np.flatnonzero((tb >= t0) & (tb < t0 + 20.0))
+    ia = np.searchsorted(ta, tb[sel])
+    assert np.array_equal(ta[ia], tb[sel])  # (the stand-in's two sensors sample together)
+    (ga, fa, _), (gb, fb, _) = rec.signals
+    return rec, (ga[ia], gb[sel], fa[ia], fb[sel]), (marks[0][ia], marks[1][sel])
+
+
+@pytest.mark.parametrize('seed, t0, before, after, marked', [
+    (0, 20.0, (0.995, 0.078), (0.334, 0.046), (13, 11)),
+    (1, 0.0, (0.264, 0.126), (0.173, 0.061), (4, 5)),
+    (2, 20.0, (1.160, 0.193), (0.236, 0.083), (7, 9)),
+])
+def test_joint_axes_leave_the_clipped_samples_out_of_their_6d_pass(seed, t0, before, after, marked):
+    """core.joint_axes without orientations given (its own VQF 6D pass, ``_six_d``: `wimu
+    calibrate-axes`) on 20 s of the impacts stand-in: the rows the saturation rule marks
+    (``acc_skipped_a``/``_b``) are a zero accelerometer sample there, as the fused filter is given:
+    both axes against the true ones (deg), before and after; nothing marked: the same numbers."""
+    from wimu_ros.core import joint_axes as jx
+    rec, (ga, gb, fa, fb), (sa, sb) = _impact_span(seed, t0)
+    assert (int(sa.sum()), int(sb.sum())) == marked
+    ja, jb = rec.joints[0]
+    plain = jx.estimate_hinge_axes(ga, gb, fa, fb, 100.0)
+    est = jx.estimate_hinge_axes(ga, gb, fa, fb, 100.0, acc_skipped_a=sa, acc_skipped_b=sb)
+    assert plain.ok and est.ok
+    assert (_axis_err(plain.axis_a, ja), _axis_err(plain.axis_b, jb)) == pytest.approx(before, abs=2e-3)
+    assert (_axis_err(est.axis_a, ja), _axis_err(est.axis_b, jb)) == pytest.approx(after, abs=2e-3)
+    none = jx.estimate_hinge_axes(ga, gb, fa, fb, 100.0, acc_skipped_a=np.zeros(len(ga), bool),
+                                  acc_skipped_b=np.zeros(len(ga), bool))
+    assert np.array_equal(none.axis_a, plain.axis_a) and np.array_equal(none.axis_b, plain.axis_b)
+    with pytest.raises(ValueError, match='acc_skipped_b'):
+        jx.estimate_hinge_axes(ga, gb, fa, fb, 100.0, acc_skipped_b=sb[:-1])
+
+
+def test_the_constraints_axis_rows_carry_the_clips_into_the_axis_estimate(tmp_path, monkeypatch):
+    """``wimu process --constraint /lab/a:/lab/b:hinge`` (axes omitted) of the impacts stand-in
+    (seed 1): the rows the axis estimate gets mark exactly the samples the fused filter left out
+    of each sensor's tilt (B's own, A's at the same stamps); the estimated axes and the joint's
+    relative orientation against the truth (deg). (The axes do not move by the marks here: the
+    orientations the constraint gives the estimate are the fused filter's, which left those
+    samples out already; the marks keep them out of its sign test and the joint position.)"""
+    from wimu_ros.bag.processor import ProcessOptions, process
+    from wimu_ros.core import joint_axes as jx
+    case = next(c for c in rb.CASES if c.name == 'impacts, clipped at 4 g, axes estimated')
+    rec = rb.make(case, 1)
+    src = tmp_path / 'in.bag'
+    rb.write_bag(src, case, rec)
+    seen = []
+    orig = jx.estimate_hinge_axes
+
+    def spy(*args, **kw):
+        seen.append((np.array(args[1]), kw['acc_skipped_a'], kw['acc_skipped_b']))
+        return orig(*args, **kw)
+
+    monkeypatch.setattr(jx, 'estimate_hinge_axes', spy)
+    out = tmp_path / 'out.bag'
+    report = process(src, out, ProcessOptions(method='fused', prefixes=list(rec.prefixes[:2]), fused_preset='default',
+                                              constraints=rb.specs(rec, True)))
+    assert len(seen) == 1
+    gb, sa, sb = seen[0]
+    marks = _marks(rec)
+    first = int(np.flatnonzero(np.all(rec.signals[1][0] == gb[0], axis=1))[0])
+    rows = slice(first, first + len(gb))
+    assert np.array_equal(rec.signals[1][0][rows], gb)
+    assert (int(sa.sum()), int(sb.sum())) == (4, 5)
+    assert np.array_equal(sb, marks[1][rows]) and np.array_equal(sa, marks[0][rows])
+    note = next(n for n in report.notes if 'axes estimated: A [' in n)
+    a, b = (np.array([float(x) for x in part.split(']')[0].split(',')]) for part in note.split('[')[1:3])
+    assert (_axis_err(a, rec.joints[0][0]), _axis_err(b, rec.joints[0][1])) == pytest.approx((1.010, 0.070), abs=3e-3)
+    e, _ = rb.score_ours(rec, out)
+    assert e[0] == pytest.approx(1.058, abs=2e-3)

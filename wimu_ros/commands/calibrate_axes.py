@@ -35,8 +35,11 @@ class InputError(Exception):
     """A bag or setting that cannot give axes (exit 2)."""
 
 
-def read_pair(bag: Path, prefixes: list[str]) -> tuple[np.ndarray, list[np.ndarray]]:
-    """(stamps s (n,), [gyr_a, gyr_b, acc_a, acc_b]) of A's samples joined with B's nearest."""
+def read_pair(bag: Path, prefixes: list[str]) -> tuple[np.ndarray, list[np.ndarray], list[np.ndarray]]:
+    """(stamps s (n,), [gyr_a, gyr_b, acc_a, acc_b], [skip_a, skip_b]) of A's samples joined with
+    B's nearest; skip: the accelerometer clipped there (core.saturation's causal rule over each
+    sensor's samples in stamp order, as the fused filter marks them: ``accel_skipped``)."""
+    from wimu_ros.core.saturation import SaturationDetector
     from wimu_ros.bag import reader as rd
 
     if not bag.exists():
@@ -74,7 +77,10 @@ def read_pair(bag: Path, prefixes: list[str]) -> tuple[np.ndarray, list[np.ndarr
     k = np.where(np.abs(tb[k - 1] - ta) <= np.abs(tb[k] - ta), k - 1, k)
     near = np.abs(tb[k] - ta) <= 0.5 * period
     t = (ta - ta[0]) * 1e-9
-    return t, [ga, np.where(near[:, None], gb[k], np.nan), fa, np.where(near[:, None], fb[k], np.nan)]
+    skip_a, skip_b = (SaturationDetector().rows(np.where(np.all(np.isfinite(f), axis=1)[:, None], f, np.nan))
+                      for f in (fa, fb))
+    return t, [ga, np.where(near[:, None], gb[k], np.nan), fa, np.where(near[:, None], fb[k], np.nan)], \
+        [skip_a, skip_b[k] & near]
 
 
 def run(args: argparse.Namespace) -> int:
@@ -87,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
               file=sys.stderr)
         return 2
     try:
-        t, (ga, gb, fa, fb) = read_pair(Path(args.bag), prefixes)
+        t, (ga, gb, fa, fb), (sa, sb) = read_pair(Path(args.bag), prefixes)
     except InputError as exc:
         print(f'wimu calibrate-axes: error: {exc}', file=sys.stderr)
         return 2
@@ -99,7 +105,8 @@ def run(args: argparse.Namespace) -> int:
         return 2
     first = int(np.flatnonzero(pick)[0])
     f = joint_axes.estimate_hinge_axes if args.joint == 'hinge' else joint_axes.estimate_elbow_axes
-    est = f(ga[pick], gb[pick], fa[pick], fb[pick], rate, t0=float(t[first]))
+    est = f(ga[pick], gb[pick], fa[pick], fb[pick], rate, t0=float(t[first]), acc_skipped_a=sa[pick],
+            acc_skipped_b=sb[pick])
     names = tuple(rd.sensor_name(p) for p in prefixes)
     line = (f'{args.joint} axes of {names[0]} -> {names[1]} from {est.t_start:.1f}-{est.t_end:.1f} s at '
             f'{rate:.1f} Hz: axis_a {np.round(est.axis_a, 4).tolist()}, axis_b {np.round(est.axis_b, 4).tolist()} '
@@ -109,6 +116,10 @@ def run(args: argparse.Namespace) -> int:
     if not est.ok:
         print(f'wimu calibrate-axes: not estimated: {est.message}', file=sys.stderr)
         return 1
+    clipped = int(sa[pick].sum()), int(sb[pick].sum())
+    if any(clipped):
+        line += (f'; the accelerometer clipped in {clipped[0]} / {clipped[1]} of the samples (core.saturation): '
+                 'not used for the tilt or the joint position')
     print(line + (f'; {est.message}' if est.message else ''))
     if args.save:
         try:

@@ -619,7 +619,10 @@ class AxesRefusals:
 class AxisRow(NamedTuple):
     """One pair of the axis estimate's data (``JointEstimator.add``'s ``raw``, built by
     ``ChainCorrector._one``): the child's stamp (s), both sensors' gyro and accelerometer
-    samples and 6D quaternions (A the parent, B the child)."""
+    samples and 6D quaternions (A the parent, B the child), and whether each accelerometer sample
+    was skipped (clipped, core.saturation: the fused filter's ``accel_skipped``; the parent's where
+    either sample it is paired from was): not the specific force, left out of the estimate's
+    accelerometer parts (``core.joint_axes``)."""
 
     t: float
     gyr_a: Sequence[float]
@@ -631,6 +634,19 @@ class AxisRow(NamedTuple):
     fields: Optional[tuple] = None
     """(mag_a, mag_b): both sensors' clean fields where they agree (combined mode), else None
     (a still parent's axis choice, ``_still_parent_axes``)."""
+    skip_a: bool = False
+    skip_b: bool = False
+
+
+def raw_row(gyro: Any, accel: Any, skipped: Optional[bool] = None) -> tuple:
+    """A sample's axis data as ``ChainCorrector.push`` takes it (``raw``): (gyro, accel) and, from a
+    fused filter, (1.0,) where its accelerometer was skipped (``accel_skipped``), else (0.0,) (a
+    sequence, interpolated with the rest between a parent's samples: ``_parent_at``)."""
+    return (gyro, accel) if skipped is None else (gyro, accel, (1.0 if skipped else 0.0,))
+
+
+def _skipped(raw: tuple) -> bool:
+    return len(raw) > 2 and raw[2][0] > 0.0
 
 
 class SensorLatest:
@@ -818,15 +834,17 @@ class JointEstimator:
         arr = [np.array([r[k] for r in rows], dtype=float) for k in range(1, 7)]  # AxisRow's gyr_a .. q_b
         # the rate of these samples from their stamps (core.rate); the configured one if they cannot tell
         rate = estimate_rate(np.array([r.t for r in rows], dtype=float)) or self.rate_hz
+        skips = [np.array([r.skip_a for r in rows], dtype=bool), np.array([r.skip_b for r in rows], dtype=bool)]
         try:
             res = est(arr[0], arr[1], arr[2], arr[3], rate, quat_a=arr[4], quat_b=arr[5],
-                      t0=rows[0].t - (rows[0].t if self.t_origin is None else self.t_origin))
+                      t0=rows[0].t - (rows[0].t if self.t_origin is None else self.t_origin),
+                      acc_skipped_a=skips[0], acc_skipped_b=skips[1])
         except Exception as exc:  # the estimator refused this data: try the next span
             return AxesOutcome(False, None, None, f'axis estimation failed: {exc}', None, 'failed',
                                f'axis estimation failed: {exc}')
         still = None
         if not res.ok and self.spec.kind == 'hinge':
-            still = self._still_parent_axes(rows, arr, rate, res)
+            still = self._still_parent_axes(rows, arr, rate, res, skips)
             res = still or res
         if res.ok:
             ja, jb = np.asarray(res.axis_a, float), np.asarray(res.axis_b, float)
@@ -849,7 +867,7 @@ class JointEstimator:
         return AxesOutcome(False, None, None, f'axes not estimated yet: {res.message}', float(res.excitation),
                            res.reason, refusal_words(res.reason, self.spec.kind))
 
-    def _still_parent_axes(self, rows: list, arr: list, rate: float, res: Any) -> Any:
+    def _still_parent_axes(self, rows: list, arr: list, rate: float, res: Any, skips: list) -> Any:
         """A hinge refused for too little excitation whose parent hardly turns (a pendulum's
         frame): ``core.joint_axes.hinge_axes_still_parent``, A's axis from B's and the relative
         heading of these rows (combined: the clean fields' heading difference in the two 6D
@@ -874,7 +892,7 @@ class JointEstimator:
         delta = np.where(np.isfinite(md), md, fill)
         alt = joint_axes.hinge_axes_still_parent(arr[1], arr[4], arr[5], delta, res.axis_b, t0=res.t_start,
                                                  rate_hz=rate, acc_a=arr[2], acc_b=arr[3], mag_a=mags[:, :3],
-                                                 mag_b=mags[:, 3:])
+                                                 mag_b=mags[:, 3:], acc_skipped_a=skips[0], acc_skipped_b=skips[1])
         return alt if alt.ok else None
 
     def restart(self, t_gone: float, t: float) -> None:
@@ -1397,7 +1415,8 @@ class ChainCorrector:
             rw = None if not want_raw else AxisRow(  # (only while collecting)
                 stamp, raw_a[0], raw[0], raw_a[1], raw[1], q_a, q6,
                 # both fields where clean and alike (a still parent's axis choice, ``_still_parent_axes``)
-                None if md is None or par.mag is None or own is None else (par.mag, own))
+                None if md is None or par.mag is None or own is None else (par.mag, own),
+                _skipped(raw_a), _skipped(raw))
             n_est, n_ref, had = len(j.estimates), j.refusals.count, j.axis_a is not None
             j.add(stamp, q_a, q6, md, rw)
             if j.refusals.count != n_ref or (not had and j.axis_a is not None):
@@ -1734,9 +1753,11 @@ def _rows(res: dict) -> list[tuple]:
     mag = res.get('mag')
     mags = [None] * n if mag is None else [m if all(map(math.isfinite, m)) else None
                                            for m in np.asarray(mag).tolist()]
-    gyro, acc = res.get('gyro'), res.get('accel')
+    gyro, acc, skip = res.get('gyro'), res.get('accel'), res.get('accel_skipped')
     raws = [None] * n if gyro is None or acc is None else list(zip(np.asarray(gyro).tolist(),
-                                                                  np.asarray(acc).tolist()))
+                                                                  np.asarray(acc).tolist())) if skip is None else \
+        [raw_row(g, a, s) for g, a, s in zip(np.asarray(gyro).tolist(), np.asarray(acc).tolist(),
+                                             np.asarray(skip, bool).tolist())]
     return [(stamps[k], q6[k], q9[k], md[k], mags[k], not fb[k], (res, k), raws[k]) for k in range(n)]
 
 
@@ -1745,8 +1766,9 @@ def _row_args(res: dict, k: int, stamp: float) -> tuple:
     fb = bool(np.asarray(res['fallback'])[k])
     mag = res.get('mag')
     m = None if mag is None else np.asarray(mag)[k].tolist()
-    gyro, acc = res.get('gyro'), res.get('accel')
-    raw = None if gyro is None or acc is None else (np.asarray(gyro)[k].tolist(), np.asarray(acc)[k].tolist())
+    gyro, acc, skip = res.get('gyro'), res.get('accel'), res.get('accel_skipped')
+    raw = None if gyro is None or acc is None else raw_row(np.asarray(gyro)[k].tolist(), np.asarray(acc)[k].tolist(),
+                                                           None if skip is None else bool(np.asarray(skip)[k]))
     return (stamp, np.asarray(res['quat6d'])[k].tolist(), np.asarray(res['quat'])[k].tolist(),
             float(np.asarray(res['mag_delta'])[k]), m if m is None or all(map(math.isfinite, m)) else None,
             not fb, (res, k), raw)
@@ -2000,7 +2022,8 @@ class OfflineConstraints:
             cc.push(p, st * 1e-9, c['quat6d'][i].tolist(), c['quat'][i].tolist(), float(c['mag_delta'][i]),
                     None if mag is None or not np.all(np.isfinite(mag)) else mag.tolist(),
                     not bool(c['fallback'][i]), None,
-                    (c['gyro'][i].tolist(), c['accel'][i].tolist()) if 'gyro' in c else None)
+                    raw_row(c['gyro'][i].tolist(), c['accel'][i].tolist(),
+                            bool(c['accel_skipped'][i]) if 'accel_skipped' in c else None) if 'gyro' in c else None)
         cc.flush()
         order = {p: np.array([r[3] for r in rows if r[2] == p], dtype=int) for p in cat}
         span = 0.5 * self.settings.fit_span

@@ -65,6 +65,14 @@ turn of either axis (the smallest singular value of the residuals' Jacobian
 per sample, other unknowns projected out) relative to that of a well-excited
 motion; ``ok`` needs at least MIN_EXCITATION.
 
+Clipped accelerometer samples (``acc_skipped_a``/``_b``: the rows core.saturation's causal rule
+marks, FusedMethod's ``accel_skipped``, as the constraint collects them): such a reading is not
+the specific force, so it is left out wherever the accelerometers count: the 6D orientations
+made here (a zero sample, as the fused filter is given), the hinge's gravity sign test and the
+joint position (the rows whose smoothing window holds one), a still parent's gravity parts.
+The gyro fits keep those rows (the gyroscope is not clipped with the accelerometer). No row
+marked: the same numbers as without.
+
 ``elbow_mounting``/``hinge_mounting`` turn axes into the mounting rotations
 of ``core.mounting`` (R_segment = R_sensor @ M), so that the joint angles of
 ``core.arm`` from arbitrarily strapped sensors equal the truth up to a
@@ -227,6 +235,23 @@ def _rows(x, name: str, n: Optional[int]) -> np.ndarray:
     return a
 
 
+def _skipped(x, name: str, n: int) -> Optional[np.ndarray]:
+    """An ``acc_skipped_*`` argument: (n,) bool, or None (also where no row is marked)."""
+    if x is None:
+        return None
+    a = np.asarray(x, dtype=bool)
+    if a.shape != (n,):
+        raise ValueError(f'{name}: expected ({n},) booleans like gyr_a\'s rows, got shape {a.shape}')
+    return a if a.any() else None
+
+
+def _clear_of(skip: Optional[np.ndarray], half: int) -> Optional[np.ndarray]:
+    """Rows more than ``half`` rows from every marked row of ``skip`` (None: none marked)."""
+    if skip is None:
+        return None
+    return ~(np.convolve(skip.astype(float), np.ones(2 * half + 1), mode='same') > 0.5)
+
+
 def _quats(q, name: str, n: int) -> np.ndarray:
     a = np.asarray(q, dtype=float)
     if a.shape != (n, 4):
@@ -291,9 +316,14 @@ class _Inputs:
     good: np.ndarray
     idx: np.ndarray
     span: tuple[float, float]
+    skip_a: Optional[np.ndarray] = None
+    skip_b: Optional[np.ndarray] = None
+    """(n,) rows whose accelerometer reading is not the specific force (``acc_skipped_a`` / ``_b``:
+    clipped, core.saturation), None where no row is."""
 
     @classmethod
-    def check(cls, gyr_a, gyr_b, acc_a, acc_b, rate_hz, quat_a, quat_b, t0) -> '_Inputs':
+    def check(cls, gyr_a, gyr_b, acc_a, acc_b, rate_hz, quat_a, quat_b, t0,
+              skip_a=None, skip_b=None) -> '_Inputs':
         rate = _rate(rate_hz)
         if isinstance(t0, bool) or not isinstance(t0, numbers.Real) or not math.isfinite(t0):
             raise ValueError(f't0: expected a finite number of seconds, got {t0!r}')
@@ -309,7 +339,15 @@ class _Inputs:
             good &= np.all(np.isfinite(np.hstack([qa, qb])), axis=1)
             good &= (np.linalg.norm(np.nan_to_num(qa), axis=1) > 0.5) & (np.linalg.norm(np.nan_to_num(qb), axis=1) > 0.5)
         idx = np.flatnonzero(good)
-        return cls(ga, gb, fa, fb, qa, qb, rate, good, idx, _span(float(t0), rate, idx, n))
+        return cls(ga, gb, fa, fb, qa, qb, rate, good, idx, _span(float(t0), rate, idx, n),
+                   _skipped(skip_a, 'acc_skipped_a', n), _skipped(skip_b, 'acc_skipped_b', n))
+
+    @property
+    def skip(self) -> Optional[np.ndarray]:
+        """(n,) rows where either accelerometer is skipped (None: none)."""
+        if self.skip_a is None:
+            return self.skip_b
+        return self.skip_a if self.skip_b is None else self.skip_a | self.skip_b
 
     def tau(self, rows: np.ndarray) -> np.ndarray:
         """Time of rows scaled to -1..1 over the finite samples (for a heading drift)."""
@@ -320,18 +358,20 @@ class _Inputs:
         """Sensor -> world rotations (n, 3, 3) of both sensors: the quats given, or VQF 6D
         (bad rows: gyro 0 and the last finite accelerometer reading; identity in the output)."""
         if self.qa is None:
-            self.qa, self.qb = (_six_d(*self._filled(g, f), self.rate) for g, f in
-                                ((self.ga, self.fa), (self.gb, self.fb)))
+            self.qa, self.qb = (_six_d(*self._filled(g, f, skip), self.rate) for g, f, skip in
+                                ((self.ga, self.fa, self.skip_a), (self.gb, self.fb, self.skip_b)))
         ident = np.array([0.0, 0.0, 0.0, 1.0])
         return (Rotation.from_quat(np.where(self.good[:, None], self.qa, ident)).as_matrix(),
                 Rotation.from_quat(np.where(self.good[:, None], self.qb, ident)).as_matrix())
 
-    def _filled(self, g: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _filled(self, g: np.ndarray, f: np.ndarray, skip: Optional[np.ndarray] = None) -> tuple[np.ndarray, np.ndarray]:
         g, f = g.copy(), f.copy()
         bad = ~self.good
         g[bad] = 0.0
         last = np.maximum.accumulate(np.where(self.good, np.arange(len(g)), self.idx[0]))
         f[bad] = f[last[bad]]
+        if skip is not None:  # a zero accelerometer sample: VQF leaves it out of the tilt (the gyro turns on)
+            f[skip] = 0.0
         return g, f
 
 
@@ -409,7 +449,7 @@ def _hinge_starts(ga: np.ndarray, gb: np.ndarray, m: int = 400, k: int = 4) -> l
 
 
 def _hinge_sign(gyr_a: np.ndarray, gyr_b: np.ndarray, acc_a: np.ndarray, acc_b: np.ndarray,
-                ja: np.ndarray, jb: np.ndarray, rate: float) -> tuple[float, str]:
+                ja: np.ndarray, jb: np.ndarray, rate: float, skip: Optional[np.ndarray] = None) -> tuple[float, str]:
     """+1 or -1 for jb so that it points as ja does, and a note when undecided.
 
     Gyro test: with consistent signs the gyro parts perpendicular to the axis,
@@ -418,7 +458,8 @@ def _hinge_sign(gyr_a: np.ndarray, gyr_b: np.ndarray, acc_a: np.ndarray, acc_b: 
     with jb flipped they do not (unless A turns only about one axis
     perpendicular to the hinge). Compared per 2 s window (the offset c free, so
     gyro bias drift does not matter). Gravity test: (R_a j_a)_z = (R_b j_b)_z
-    exactly, seen in the low-passed accelerometers."""
+    exactly, seen in the low-passed accelerometers (without the rows whose low-pass reaches a
+    ``skip`` row: a clipped accelerometer's)."""
     Ba, Bb = _basis(ja), _basis(jb)
     za = gyr_a @ Ba[:, 1] + 1j * (gyr_a @ Ba[:, 2])
     wa = gyr_a @ ja
@@ -442,7 +483,11 @@ def _hinge_sign(gyr_a: np.ndarray, gyr_b: np.ndarray, acc_a: np.ndarray, acc_b: 
     kern = np.ones(k) / k
     pa = np.convolve(acc_a @ ja, kern, mode='same')
     pb = np.convolve(acc_b @ jb, kern, mode='same')
-    grav_vote = float(np.mean(pa * pb)) / 9.81 ** 2  # ~ mean (vertical part of the axis)^2, signed
+    clear = _clear_of(skip, k)
+    if clear is None:
+        grav_vote = float(np.mean(pa * pb)) / 9.81 ** 2  # ~ mean (vertical part of the axis)^2, signed
+    else:
+        grav_vote = float(np.mean(pa[clear] * pb[clear])) / 9.81 ** 2 if clear.any() else 0.0
     if abs(gyro_vote) >= 0.2 and abs(gyro_vote) >= 5 * abs(grav_vote):
         return (1.0 if gyro_vote > 0 else -1.0), ''
     if abs(grav_vote) >= 0.02:
@@ -458,7 +503,7 @@ def _canonical(v: np.ndarray) -> float:
 
 
 def estimate_hinge_axes(gyr_a, gyr_b, acc_a, acc_b, rate_hz, quat_a=None, quat_b=None, *,
-                        t0: float = 0.0, refine: bool = True) -> AxisEstimate:
+                        t0: float = 0.0, refine: bool = True, acc_skipped_a=None, acc_skipped_b=None) -> AxisEstimate:
     """Hinge axis in sensor A and in sensor B from the gyros, refined with the orientations.
 
     ``quat_a``/``quat_b``: (n, 4) x, y, z, w sensor -> world from 6D or 9D
@@ -467,9 +512,12 @@ def estimate_hinge_axes(gyr_a, gyr_b, acc_a, acc_b, rate_hz, quat_a=None, quat_b
     no long axes; the sign by convention). ``t0``: time (s) of the first
     sample, for the time span in messages. Non-finite rows are left out. ValueError for
     arrays of the wrong shape or a bad rate (settings); every other problem is
-    an estimate with ok=False.
+    an estimate with ok=False. ``acc_skipped_a``/``_b``: (n,) rows whose accelerometer
+    reading was skipped (clipped, core.saturation; FusedMethod's ``accel_skipped``): not in
+    the 6D orientations made here, the gravity sign test or the joint position (the module's
+    note on clipped samples).
     """
-    inp = _Inputs.check(gyr_a, gyr_b, acc_a, acc_b, rate_hz, quat_a, quat_b, t0)
+    inp = _Inputs.check(gyr_a, gyr_b, acc_a, acc_b, rate_hz, quat_a, quat_b, t0, acc_skipped_a, acc_skipped_b)
     ga, gb, fa, fb, rate, good, idx, span = inp.ga, inp.gb, inp.fa, inp.fb, inp.rate, inp.good, inp.idx, inp.span
     if idx.size < MIN_SAMPLES:
         return _fail('hinge', 'few_samples', f'too few samples {_where(span)} ({idx.size} finite, need {MIN_SAMPLES})',
@@ -492,7 +540,7 @@ def estimate_hinge_axes(gyr_a, gyr_b, acc_a, acc_b, rate_hz, quat_a=None, quat_b
     res = _hinge_residual(sa, sb, ja, jb)
     rms = float(np.sqrt(np.mean(res ** 2)))
     excitation, _ = _excitation(J, 4, HINGE_FULL_SENSITIVITY)
-    s, note = _hinge_sign(ga[idx], gb[idx], fa[idx], fb[idx], ja, jb, rate)
+    s, note = _hinge_sign(ga[idx], gb[idx], fa[idx], fb[idx], ja, jb, rate, None if inp.skip is None else inp.skip[idx])
     jb = s * jb
     extra: dict = {}
     sign = None
@@ -510,8 +558,9 @@ def estimate_hinge_axes(gyr_a, gyr_b, acc_a, acc_b, rate_hz, quat_a=None, quat_b
         # the hinge's position seen from each sensor (sensor A proximal of it, B distal)
         R_ab = _relative(Ra, Rb, d0 + d1 * inp.tau(np.arange(len(ga))))
         seg = _longest_run(good)
-        o_a, o_b, cov = _joint_centre(*_lever_terms(ga[seg], fa[seg], rate),
-                                      *_lever_terms(gb[seg], fb[seg], rate), R_ab[seg])
+        (Ga, sfa), (Gb, sfb) = _lever_terms(ga[seg], fa[seg], rate), _lever_terms(gb[seg], fb[seg], rate)
+        keep = _lever_rows(inp, seg, rate)
+        o_a, o_b, cov = _joint_centre(Ga[keep], sfa[keep], Gb[keep], sfb[keep], R_ab[seg][keep])
         x_a, x_b = o_a - (o_a @ ja) * ja, -(o_b - (o_b @ jb) * jb)
         extra['heading_offset'] = float(math.remainder(d0, 2 * math.pi))
         excitation = max(excitation, _hinge_orientation_excitation(Ra[use], Rb[use], inp.tau(use), ja, jb, d0, d1))
@@ -540,7 +589,8 @@ CHILD_AXIS_MIN_RATE = 0.2
 
 
 def hinge_axes_still_parent(gyr_b, quat_a, quat_b, delta=None, axis_b_hint=None, *, t0: float = 0.0,
-                            rate_hz: float = 100.0, acc_a=None, acc_b=None, mag_a=None, mag_b=None) -> AxisEstimate:
+                            rate_hz: float = 100.0, acc_a=None, acc_b=None, mag_a=None, mag_b=None,
+                            acc_skipped_a=None, acc_skipped_b=None) -> AxisEstimate:
     """Hinge axes where the parent A hardly turns (a pendulum's frame): B's axis from B's own
     rotation, A's from it and the relative orientation, ``j_a = mean R_a^T Rz(delta) R_b j_b``.
 
@@ -566,7 +616,8 @@ def hinge_axes_still_parent(gyr_b, quat_a, quat_b, delta=None, axis_b_hint=None,
     (benchmarks/constraint.py, 1-3 deg of sway, 2026-12-15): A's axis 0.1-1.1 deg off with or
     without the fields, accelerometer offsets of 0.3 m/s^2 or none; the means alone (before)
     0.01-0.3 deg clean but 0.6-4.4 with those offsets, the 6D heading differences 1.7-3.5, the
-    refused fit's heading 3-51 deg."""
+    refused fit's heading 3-51 deg. ``acc_skipped_a``/``_b``: rows whose accelerometer was skipped
+    (clipped: the module's note): not in gravity's parts."""
     rate = _rate(rate_hz)
     gb = _rows(gyr_b, 'gyr_b', None)
     n = len(gb)
@@ -608,8 +659,12 @@ def hinge_axes_still_parent(gyr_b, quat_a, quat_b, delta=None, axis_b_hint=None,
     how = 'the relative heading taken as right there'
     if acc_a is not None and acc_b is not None:
         mags = [None if x is None else _rows(x, nm, n)[idx] for x, nm in ((mag_a, 'mag_a'), (mag_b, 'mag_b'))]
-        got = _axis_from_parts(jb, ja, _rows(acc_a, 'acc_a', n)[idx], _rows(acc_b, 'acc_b', n)[idx], *mags,
-                               rate, _unit(np.mean(up, axis=0)))
+        fa, fb = _rows(acc_a, 'acc_a', n), _rows(acc_b, 'acc_b', n)
+        skip = [_skipped(x, nm, n) for x, nm in ((acc_skipped_a, 'acc_skipped_a'), (acc_skipped_b, 'acc_skipped_b'))]
+        if any(x is not None for x in skip):  # (a row is left out where either is: NaN)
+            either = np.any([x for x in skip if x is not None], axis=0)
+            fa, fb = np.where(either[:, None], np.nan, fa), np.where(either[:, None], np.nan, fb)
+        got = _axis_from_parts(jb, ja, fa[idx], fb[idx], *mags, rate, _unit(np.mean(up, axis=0)))
         if got is not None:
             axis, sd, field = got
             near = math.degrees(math.acos(min(1.0, float(axis @ ja)))) <= INVARIANT_AGREE_DEG
@@ -833,16 +888,34 @@ for the joint positions (soft-tissue wobble, up to a few Hz, is mostly faster th
 the positions only decide signs and the flexion zero)."""
 
 
+def _lever_window(rate: float, n: int) -> int:
+    """The Savitzky-Golay window (samples, odd) of ``_lever_terms`` over n rows."""
+    win = max(5, int(round(CENTRE_WINDOW * rate)) | 1)
+    if win > n:
+        win = max(3, (n - 1) | 1 if n % 2 == 0 else n)
+    return win
+
+
 def _lever_terms(gyr: np.ndarray, acc: np.ndarray, rate: float) -> tuple[np.ndarray, np.ndarray]:
     """(G (n, 3, 3), smoothed specific force (n, 3)): the specific force at a point o fixed
     on the sensor's segment is f + G o, G = [w']x + [w]x^2."""
-    win = max(5, int(round(CENTRE_WINDOW * rate)) | 1)
-    if win > len(gyr):
-        win = max(3, (len(gyr) - 1) | 1 if len(gyr) % 2 == 0 else len(gyr))
+    win = _lever_window(rate, len(gyr))
     g = savgol_filter(gyr, win, 2, axis=0)
     dg = savgol_filter(gyr, win, 2, deriv=1, delta=1.0 / rate, axis=0)
     S = _skew(g)
     return _skew(dg) + S @ S, savgol_filter(acc, win, 2, axis=0)
+
+
+def _lever_rows(inp: _Inputs, seg: slice, rate: float):
+    """The rows of ``_lever_terms`` over ``seg`` the joint position is fitted from: all (a slice)
+    where no accelerometer was skipped, else those whose smoothing window holds no skipped row
+    of either sensor (a clipped reading is not the specific force, and the window spreads it);
+    none where fewer than ``MIN_SAMPLES`` are left (the joint position then not seen)."""
+    skip = inp.skip
+    if skip is None or not skip[seg].any():
+        return slice(None)
+    keep = _clear_of(skip[seg], _lever_window(rate, len(skip[seg])) // 2)
+    return keep if int(keep.sum()) >= MIN_SAMPLES else np.zeros(len(keep), dtype=bool)  # (too few: not seen)
 
 
 def _joint_centre(Ga, fa, Gb, fb, R_ab):
@@ -851,6 +924,8 @@ def _joint_centre(Ga, fa, Gb, fb, R_ab):
     The elbow's acceleration is the same seen from both sensors:
     f_a + G_a o_a = R_ab (f_b + G_b o_b) (Seel et al. 2012, in vector form with the
     relative orientation): linear least squares."""
+    if not len(Ga):  # (every row near a clipped reading: ``_lever_rows``)
+        return np.zeros(3), np.zeros(3), np.full((6, 6), np.inf)
     A = np.concatenate([Ga, -R_ab @ Gb], axis=2).reshape(-1, 6)
     y = (np.einsum('nij,nj->ni', R_ab, fb) - fa).reshape(-1)
     sol, *_ = np.linalg.lstsq(A, y, rcond=None)
@@ -877,6 +952,8 @@ def _fixed_point(G, f, R) -> tuple[np.ndarray, float]:
     """A point fixed in the world (the shoulder of a still trunk) seen from a sensor:
     f + G o = R^T (0, 0, g). Returns (o, share of the specific force's variance the fit explains)."""
     y = (np.einsum('nji,j->ni', R, np.array([0.0, 0.0, 9.80665])) - f)
+    if not len(G):
+        return np.zeros(3), 0.0
     A = G.reshape(-1, 3)
     sol, *_ = np.linalg.lstsq(A, y.reshape(-1), rcond=None)
     if not np.all(np.isfinite(sol)):
@@ -887,16 +964,17 @@ def _fixed_point(G, f, R) -> tuple[np.ndarray, float]:
 
 
 def estimate_elbow_axes(gyr_a, gyr_b, acc_a, acc_b, rate_hz, quat_a=None, quat_b=None, *,
-                        t0: float = 0.0) -> AxisEstimate:
+                        t0: float = 0.0, acc_skipped_a=None, acc_skipped_b=None) -> AxisEstimate:
     """Elbow flexion axis in the upper-arm sensor A and pronation axis in the forearm sensor B.
 
     ``quat_a``/``quat_b``: (n, 4) x, y, z, w sensor -> world from 6D or 9D
     filters (each may have its own heading); None: VQF 6D from the gyros and
     accelerometers here. ``t0``: time (s) of the first sample, for messages.
     Non-finite rows are left out. ValueError for arrays of the wrong shape or a
-    bad rate; every other problem is an estimate with ok=False.
+    bad rate; every other problem is an estimate with ok=False. ``acc_skipped_a``/``_b``: as
+    ``estimate_hinge_axes``' (the module's note on clipped samples).
     """
-    inp = _Inputs.check(gyr_a, gyr_b, acc_a, acc_b, rate_hz, quat_a, quat_b, t0)
+    inp = _Inputs.check(gyr_a, gyr_b, acc_a, acc_b, rate_hz, quat_a, quat_b, t0, acc_skipped_a, acc_skipped_b)
     ga, gb, fa, fb, rate, good, idx, span = inp.ga, inp.gb, inp.fa, inp.fb, inp.rate, inp.good, inp.idx, inp.span
     n = len(ga)
     if idx.size < MIN_SAMPLES:
@@ -944,7 +1022,9 @@ def estimate_elbow_axes(gyr_a, gyr_b, acc_a, acc_b, rate_hz, quat_a=None, quat_b
     seg = _longest_run(good)
     Ga, sfa = _lever_terms(ga[seg], fa[seg], rate)
     Gb, sfb = _lever_terms(gb[seg], fb[seg], rate)
-    o_a, o_b, cov = _joint_centre(Ga, sfa, Gb, sfb, R_ab[seg])
+    keep = _lever_rows(inp, seg, rate)
+    Ga, sfa, Gb, sfb = Ga[keep], sfa[keep], Gb[keep], sfb[keep]
+    o_a, o_b, cov = _joint_centre(Ga, sfa, Gb, sfb, R_ab[seg][keep])
     notes = []
     along_b = float(o_b @ j2)
     if _seen(o_b, cov[3:, 3:], np.outer(j2, j2)):
@@ -956,7 +1036,7 @@ def estimate_elbow_axes(gyr_a, gyr_b, acc_a, acc_b, rate_hz, quat_a=None, quat_b
     j2 = s2 * j2
     # the upper arm's long axis: from the shoulder (a still point: the trunk kept still) to the
     # elbow when the shoulder fits, else from the sensor to the elbow, else the sensor's x
-    o_s, fit = _fixed_point(Ga, sfa, Ra_all[seg])
+    o_s, fit = _fixed_point(Ga, sfa, Ra_all[seg][keep])
     humerus = (o_a - o_s) - ((o_a - o_s) @ j1) * j1
     to_elbow = o_a - (o_a @ j1) * j1
     if fit >= MIN_SHOULDER_FIT and np.linalg.norm(humerus) >= MIN_HUMERUS:

@@ -304,7 +304,8 @@ class SensorTrack:
             self.log.warning(self.no_field[0])
         q6 = res.quat if res.quat6d is None else res.quat6d  # (None: the ecompass fallback, passed on as it is)
         released = self.corrector.push(self.where, stamp * 1e-9, q6.tolist(), res.quat.tolist(),
-                                       res.mag_delta, mag, not res.fallback, (self, imu, res), (gyro, accel))
+                                       res.mag_delta, mag, not res.fallback, (self, imu, res),
+                                       core_constraint.raw_row(gyro, accel, res.accel_skipped if self.fused else None))
         if released:
             self.emit(released)
         if self.corrector.hold_note and not self.corrector.hold_logged:
