@@ -236,6 +236,13 @@ class SaturationLog:
                    'those were' if detector.clipped > 1 else 'it was')
                 + ' not used for the tilt (the gyroscope alone turned the orientation there)')
 
+    def first_line(self, detector: SaturationDetector) -> str:
+        """The live node's warning at a sensor's first clipped sample (the counts follow on
+        /diagnostics: ``status``)."""
+        return (f'{self.where}: the accelerometer saturated (an axis at its range, {detector.range_text()}): '
+                'such samples and the rest of their shocks are not used for the tilt (the gyroscope alone '
+                f'turns the orientation there); counts on /diagnostics (wimu accelerometer {self.where})')
+
     def status(self, detector: SaturationDetector):
         """The /diagnostics status of the sensor's accelerometer (core.health.HealthStatus): WARN
         with ``note`` once a sample was skipped."""

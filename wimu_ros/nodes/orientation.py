@@ -339,11 +339,7 @@ class SensorTrack:
         first = skipped and not self.clips.spans
         self.clips.add_one(stamp_ns * 1e-9, skipped)
         if first:
-            sat = self.method.saturation
-            self.logger.warning(f'{self.where}/imu/data_raw: the accelerometer saturated (an axis at its range, '
-                                f'{sat.range_text()}): such samples and the rest of their shocks are not used '
-                                f'for the tilt (the gyroscope alone turns the orientation there); counts on '
-                                f'/diagnostics (wimu accelerometer {self.where}/imu/data_raw)')
+            self.logger.warning(self.clips.first_line(self.method.saturation))
 
     @staticmethod
     def publish_released(rel) -> None:
